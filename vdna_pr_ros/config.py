@@ -1,0 +1,229 @@
+"""One configuration schema, shared by YAML files, CLI options and ROS node parameters.
+
+Every section is a flat dataclass of scalars and lists so that it maps one-to-one onto ROS
+parameters (``section.field``) and onto YAML (``section: {field: value}``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from vdna_pr_ros.errors import ConfigError
+
+
+@dataclass
+class BackboneConfig:
+    """Which frozen feature extractor to run and which of its layers to read."""
+
+    #: ``onnx`` (any ONNX graph), ``dinov2`` (HF dir / hub id or official .pth), ``tiny-random``.
+    kind: str = 'onnx'
+    #: .onnx file, HF-format directory or hub id, or a facebookresearch ``.pth`` checkpoint.
+    weights: str = ''
+    #: DINOv2 size: vits14, vitb14, vitl14, vitg14 (ignored by other kinds).
+    arch: str = 'vitb14'
+    #: Layer names to read; empty means the backbone's default list.
+    layers: list[str] = field(default_factory=list)
+    #: Square input side in pixels (DINOv2: a multiple of 14).
+    image_size: int = 224
+    #: Images per forward pass.
+    batch_size: int = 8
+    #: CPU threads for the backbone (0 = library default).
+    threads: int = 0
+
+    @classmethod
+    def from_spec(cls, spec: str, **overrides: Any) -> 'BackboneConfig':
+        """Parse ``kind:weights`` shorthands such as ``onnx:model.onnx`` or ``tiny-random``."""
+        kind, _, weights = spec.partition(':')
+        return cls(kind=kind, weights=weights, **overrides)
+
+
+@dataclass
+class VdnaConfig:
+    """Visual DNA: per-neuron histograms over a window of consecutive frames."""
+
+    #: Histogram bins per neuron (paper: 500).
+    bins: int = 500
+    #: Frames per window (paper: L = 5).
+    seq_len: int = 5
+    #: Calibration range expansion around the measured [min, max] (VDNA convention: 1.2).
+    range_scale: float = 1.2
+    #: Calibration artefact path (empty: calibrate on the fly where a tool allows it).
+    calibration: str = ''
+
+
+@dataclass
+class DescriptorConfig:
+    """How a window's VDNA becomes a searchable vector."""
+
+    #: Method name, e.g. ``vdna-pr``, ``vdna-quantile``; see ``vdna_pr_ros.methods``.
+    method: str = 'vdna-quantile'
+    #: Encoder checkpoint for ``vdna-pr`` methods.
+    checkpoint: str = ''
+    #: Neuron selection: ``all``, a layer index ``12``, a range ``9:12``, or layer names.
+    selection: str = 'all'
+    #: Quantiles per neuron for the training-free quantile encoder.
+    quantiles: int = 4
+
+
+@dataclass
+class EncoderConfig:
+    """Shape of the shared 1D-CNN encoder E and of the training head W."""
+
+    #: Code size per neuron (paper: h = 4).
+    code_dim: int = 4
+    #: Output size of the linear training head W (paper: d = 128).
+    head_dim: int = 128
+    #: Channel widths of the six conv layers.
+    channels: list[int] = field(default_factory=lambda: [8, 16, 16, 32, 32, 32])
+    #: Hidden sizes of the first two linear layers.
+    hidden: list[int] = field(default_factory=lambda: [64, 32])
+
+
+@dataclass
+class TrainConfig:
+    """Triplet training with hard-negative mining (paper III-C)."""
+
+    epochs: int = 5
+    lr: float = 1e-3
+    weight_decay: float = 1e-2
+    margin: float = 0.1
+    seed: int = 0
+    #: Mining cache sizes and schedule (paper: 1000 queries, 5000 negatives, 500 kept, 1500).
+    cache_queries: int = 1000
+    cache_negatives: int = 5000
+    keep_hardest: int = 500
+    refresh_every: int = 1500
+    positives_per_triplet: int = 1
+    negatives_per_triplet: int = 5
+    batch_triplets: int = 4
+    #: Ground truth: positives within this many frames (index GT) or metres (metric GT).
+    pos_frames: int = 1
+    neg_frames: int = 10
+    pos_metres: float = 10.0
+    neg_metres: float = 25.0
+    #: Neurons sampled per step (0 = all); a cheap, unbiased way to train on a CPU.
+    neurons_per_step: int = 0
+    out_dir: str = 'runs/train'
+
+
+@dataclass
+class MapConfig:
+    """How reference maps are built and searched."""
+
+    #: Every N-th window becomes a map entry (1 = all).
+    every_n: int = 1
+    #: Minimum seconds between map entries (0 = off).
+    every_seconds: float = 0.0
+    #: Minimum metres between map entries when poses exist (0 = off).
+    every_metres: float = 0.0
+    #: ``flat`` (exact), ``ivf`` (approximate + exact re-ranking) or ``auto``.
+    index: str = 'auto'
+    #: Entries above which ``auto`` switches to the approximate index.
+    auto_threshold: int = 20000
+    #: Shortlist size re-ranked exactly by the approximate index.
+    rerank: int = 100
+
+
+@dataclass
+class NodeConfig:
+    """ROS node behaviour (topics, QoS, thresholds); see config/vpr_node.yaml."""
+
+    image_topic: str = '/camera/image_raw'
+    #: ``raw`` (sensor_msgs/Image) or ``compressed`` (sensor_msgs/CompressedImage).
+    image_transport: str = 'raw'
+    #: ``sensor_data`` (best effort) or ``reliable``.
+    qos: str = 'sensor_data'
+    map_path: str = ''
+    map_frame: str = 'map'
+    top_k: int = 5
+    accept_distance: float = 1.0
+    min_stamp_gap: float = 0.0
+    max_frame_gap: float = 2.0
+    online: bool = False
+    add_every: int = 1
+    exclude_recent_s: float = 30.0
+    exclude_recent_entries: int = 0
+    save_map_on_shutdown: str = ''
+    publish_match_image: bool = False
+    diagnostics_period: float = 1.0
+
+
+@dataclass
+class Config:
+    """The whole schema; YAML files hold any subset of its sections."""
+
+    backbone: BackboneConfig = field(default_factory=BackboneConfig)
+    vdna: VdnaConfig = field(default_factory=VdnaConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    map: MapConfig = field(default_factory=MapConfig)
+    node: NodeConfig = field(default_factory=NodeConfig)
+
+
+def _coerce(section_name: str, cls: type, values: dict) -> Any:
+    if not isinstance(values, dict):
+        raise ConfigError(f'section {section_name!r}: expected a mapping, got {values!r}')
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ConfigError(
+            f'section {section_name!r}: unknown key(s) {unknown}; valid keys: {sorted(known)}')
+    default = cls()
+    kwargs = {}
+    for name, value in values.items():
+        expected = type(getattr(default, name))
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if expected is list and isinstance(value, tuple):
+            value = list(value)
+        if not isinstance(value, expected) or (expected is int and isinstance(value, bool)):
+            raise ConfigError(
+                f'{section_name}.{name}: expected {expected.__name__}, got {value!r}')
+        kwargs[name] = value
+    return cls(**kwargs)
+
+
+def config_from_dict(data: dict | None) -> Config:
+    """Build a :class:`Config` from nested dicts, rejecting unknown sections and keys."""
+    data = data or {}
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    unknown = sorted(set(data) - set(sections))
+    if unknown:
+        raise ConfigError(f'unknown config section(s) {unknown}; valid: {sorted(sections)}')
+    kwargs = {}
+    for name, f in sections.items():
+        if name in data:
+            kwargs[name] = _coerce(name, f.default_factory, data[name])
+    return Config(**kwargs)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a YAML config file (plain sections, or the ROS ``/**: ros__parameters:`` layout)."""
+    if not path:
+        return Config()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f'config file {str(path)!r} does not exist') from None
+    except yaml.YAMLError as err:
+        raise ConfigError(f'config file {str(path)!r} is not valid YAML: {err}') from err
+    if isinstance(data, dict) and len(data) == 1:
+        (only,) = data.values()
+        if isinstance(only, dict) and 'ros__parameters' in only:
+            data = only['ros__parameters']
+    try:
+        return config_from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f'{path}: {err}') from err
+
+
+def config_to_dict(cfg: Config) -> dict:
+    """Nested plain dict of a config (for YAML, JSON and artefact metadata)."""
+    return dataclasses.asdict(cfg)
