@@ -1,0 +1,90 @@
+"""Per-frame histogram binning, vectorised over every neuron of every layer at once.
+
+One frame's counts are ``(neurons, bins)`` small integers (at most the number of positions of
+the neuron's layer), stored as uint8 when every layer has < 256 positions, else uint16.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from vdna_pr_ros.errors import ActivationError
+from vdna_pr_ros.vdna.calibration import Calibration, check_finite
+
+
+def count_dtype(positions: Sequence[int]) -> torch.dtype:
+    """Smallest unsigned dtype that holds one frame's count for any layer."""
+    return torch.uint8 if max(positions) <= 255 else torch.int16 if max(positions) < 32768 \
+        else torch.int32
+
+
+class Binner:
+    """Bins per-layer activations into per-neuron histograms under one calibration."""
+
+    def __init__(self, calibration: Calibration) -> None:
+        self.calibration = calibration
+        self.bins = calibration.bins
+        self._scale = (calibration.bins / (calibration.hi - calibration.lo)).float()
+        self._lo = calibration.lo.float()
+        n = calibration.n_neurons
+        self._neuron_offset = torch.arange(n, dtype=torch.int64) * self.bins
+
+    def positions(self, layers: Sequence[torch.Tensor]) -> torch.Tensor:
+        """Positions per neuron (its layer's position count), shape (neurons,)."""
+        return torch.cat([torch.full((a.shape[1],), a.shape[2], dtype=torch.int64)
+                          for a in layers])
+
+    def bin_batch(self, layers: Sequence[torch.Tensor], check: bool = True) -> torch.Tensor:
+        """Return (batch, neurons, bins) counts for per-layer (batch, neurons_l, positions_l).
+
+        Bin index arithmetic is uniform, so ``floor`` replaces a bucketize; one bincount over the
+        flattened indices of all layers and frames then fills every histogram at once.
+        """
+        calib = self.calibration
+        widths = tuple(a.shape[1] for a in layers)
+        if widths != tuple(calib.neurons_per_layer):
+            raise ActivationError(
+                f'activations have {widths} neurons per layer, the calibration expects '
+                f'{tuple(calib.neurons_per_layer)} (layers {list(calib.layer_names)})')
+        if check:
+            check_finite(layers, calib.layer_names)
+        batch = layers[0].shape[0]
+        n_total = calib.n_neurons
+        flat, start = [], 0
+        for act in layers:
+            stop = start + act.shape[1]
+            idx = ((act - self._lo[start:stop, None]) * self._scale[start:stop, None]).floor_()
+            idx = idx.clamp_(0, self.bins - 1).to(torch.int64)
+            idx += self._neuron_offset[start:stop, None]
+            idx += (torch.arange(batch, dtype=torch.int64) * (n_total * self.bins))[:, None, None]
+            flat.append(idx.reshape(-1))
+            start = stop
+        counts = torch.bincount(torch.cat(flat), minlength=batch * n_total * self.bins)
+        dtype = count_dtype([a.shape[2] for a in layers])
+        return counts.view(batch, n_total, self.bins).to(dtype)
+
+
+def normalise(counts: torch.Tensor) -> torch.Tensor:
+    """Divide each neuron's counts by their sum: a histogram that does not depend on L."""
+    counts = counts.to(torch.float32)
+    return counts / counts.sum(dim=-1, keepdim=True).clamp_min(1.0)
+
+
+def histc_reference(layers: Sequence[torch.Tensor], calibration: Calibration) -> torch.Tensor:
+    """Slow per-neuron ``torch.histc`` loop (what the original VDNA library does), for checks.
+
+    Values are clamped into [lo, hi] first so that both methods count every position.
+    """
+    rows, start = [], 0
+    bins = calibration.bins
+    for act in layers:
+        for c in range(act.shape[1]):
+            lo = float(calibration.lo[start + c])
+            hi = float(calibration.hi[start + c])
+            x = act[0, c].clamp(lo, hi)
+            # histc puts x == hi into the last bin, like our clamp of the index
+            rows.append(torch.histc(x, bins=bins, min=lo, max=hi))
+        start += act.shape[1]
+    return torch.stack(rows).to(torch.int64)
