@@ -13,8 +13,6 @@ from pathlib import Path
 import tempfile
 from typing import Any, Iterator
 
-import torch
-
 from vdna_pr_ros.errors import ArtefactFormatError, IncompatibleArtefactError
 
 
@@ -36,6 +34,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def save_artefact(path: str | Path, kind: str, version: int, meta: dict, tensors: dict) -> None:
     """Write ``{'meta': ..., 'tensors': ...}`` atomically with torch.save."""
+    import torch  # lazy: lets torch-free modules (evaluation) use atomic_path
+
     payload = {'meta': {'kind': kind, 'format_version': version, **meta}, 'tensors': tensors}
     with atomic_path(path) as tmp:
         torch.save(payload, tmp)
@@ -46,6 +46,8 @@ def load_artefact(path: str | Path, kind: str, version: int) -> tuple[dict, dict
     path = Path(path)
     if not path.is_file():
         raise ArtefactFormatError(f'{kind} file {str(path)!r} does not exist')
+    import torch
+
     try:
         payload = torch.load(path, map_location='cpu', weights_only=True)
     except Exception as err:  # torch raises many types for truncated/foreign files

@@ -82,6 +82,10 @@ class EncoderConfig:
     channels: list[int] = field(default_factory=lambda: [8, 16, 16, 32, 32, 32])
     #: Hidden sizes of the first two linear layers.
     hidden: list[int] = field(default_factory=lambda: [64, 32])
+    #: Kernel sizes of the six conv layers; a 0 first entry means ceil(bins / 20) (patchify).
+    kernels: list[int] = field(default_factory=lambda: [0, 3, 3, 3, 3, 3])
+    #: Strides of the six conv layers; a 0 first entry means the first kernel size.
+    strides: list[int] = field(default_factory=lambda: [0, 2, 1, 2, 1, 1])
 
 
 @dataclass
@@ -109,6 +113,26 @@ class TrainConfig:
     #: Neurons sampled per step (0 = all); a cheap, unbiased way to train on a CPU.
     neurons_per_step: int = 0
     out_dir: str = 'runs/train'
+    #: Traverses of one route (image folders or bags, same frame index = same place).
+    traverses: list[str] = field(default_factory=list)
+    #: Name of the last training frame of each traverse; later frames validate ('' = last 20 %).
+    split_after: str = ''
+    #: Ground truth: ``frames`` (frame-index tolerance) or ``metres`` (needs poses).
+    gt: str = 'frames'
+    #: Where per-frame feature caches are kept (one per traverse + calibration).
+    cache_dir: str = 'runs/cache'
+    #: Calibrate on every N-th training frame when no vdna.calibration file is given.
+    calibration_every: int = 8
+    #: What the triplet loss sees: ``head`` (W's output, paper) or ``codes`` (E's codes).
+    loss_on: str = 'head'
+    #: Neurons used to describe windows while mining (0 = all); a fixed random subset.
+    mining_neurons: int = 0
+    #: Triplets per epoch (0 = one per query window with a positive).
+    triplets_per_epoch: int = 0
+    #: Validation descriptor that picks the best checkpoint: ``codes`` (vdna-pr) or ``head``.
+    select_by: str = 'codes'
+    #: Stop (validate, save) once training has run this many minutes (0 = no limit).
+    max_minutes: float = 0.0
 
 
 @dataclass
@@ -133,24 +157,45 @@ class MapConfig:
 class NodeConfig:
     """ROS node behaviour (topics, QoS, thresholds); see config/vpr_node.yaml."""
 
+    #: Camera topic to subscribe to.
     image_topic: str = '/camera/image_raw'
     #: ``raw`` (sensor_msgs/Image) or ``compressed`` (sensor_msgs/CompressedImage).
     image_transport: str = 'raw'
     #: ``sensor_data`` (best effort) or ``reliable``.
     qos: str = 'sensor_data'
+    #: Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
     map_path: str = ''
+    #: frame_id of candidate poses (PoseArray header).
     map_frame: str = 'map'
+    #: Candidates published per query.
     top_k: int = 5
+    #: A candidate is accepted when its descriptor distance is at most this.
     accept_distance: float = 1.0
+    #: Seconds: frames closer than this to the last one used are skipped (0 = use all).
     min_stamp_gap: float = 0.0
+    #: Seconds: a larger stamp gap between frames restarts the window (0 = never).
     max_frame_gap: float = 2.0
+    #: Online loop closure: add the node's own windows to the map while driving.
     online: bool = False
+    #: Online: add every N-th window.
     add_every: int = 1
+    #: Online: add a window once the robot moved this far (metres, needs odom_topic; 0 = off).
+    add_every_metres: float = 0.0
+    #: nav_msgs/Odometry topic giving poses for entries added online (empty = none).
+    odom_topic: str = ''
+    #: Online: entries added less than this many seconds before the query are not searched.
     exclude_recent_s: float = 30.0
+    #: Online: the newest N entries added online are not searched.
     exclude_recent_entries: int = 0
+    #: Map file written at shutdown and by ~/save_map (empty: no save at shutdown, and
+    #: ~/save_map writes map_path).
     save_map_on_shutdown: str = ''
+    #: Publish ~/match_image (query and best match side by side).
     publish_match_image: bool = False
+    #: Seconds between /diagnostics messages.
     diagnostics_period: float = 1.0
+    #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.
+    max_image_pixels: int = 50_000_000
 
 
 @dataclass

@@ -1,0 +1,87 @@
+# Parameters of vpr_node (vdna_pr_ros). Generated from vdna_pr_ros/config.py by
+# vdna_pr_ros.ros.params.params_yaml(); load with
+#   ros2 run vdna_pr_ros vpr_node --ros-args --params-file config/vpr_node.yaml
+# [ro] = read-only: set it at start-up, a change needs a restart.
+/**:
+  ros__parameters:
+    node:
+      # Camera topic to subscribe to. [ro]
+      image_topic: '/camera/image_raw'
+      # raw (sensor_msgs/Image) or compressed (sensor_msgs/CompressedImage). One of: raw,
+      # compressed. [ro]
+      image_transport: 'raw'
+      # sensor_data (best effort) or reliable. One of: sensor_data, reliable. [ro]
+      qos: 'sensor_data'
+      # Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true). [ro]
+      map_path: ''
+      # frame_id of candidate poses (PoseArray header).
+      map_frame: 'map'
+      # Candidates published per query. Range [1, 1000].
+      top_k: 5
+      # A candidate is accepted when its descriptor distance is at most this. Range [0, 1e+09].
+      accept_distance: 1.0
+      # Seconds: frames closer than this to the last one used are skipped (0 = use all). Range [0,
+      # 3600].
+      min_stamp_gap: 0.0
+      # Seconds: a larger stamp gap between frames restarts the window (0 = never). Range [0, 3600].
+      max_frame_gap: 2.0
+      # Online loop closure: add the node's own windows to the map while driving.
+      online: false
+      # Online: add every N-th window. Range [1, 1e+06].
+      add_every: 1
+      # Online: add a window once the robot moved this far (metres, needs odom_topic; 0 = off).
+      # Range [0, 1e+06].
+      add_every_metres: 0.0
+      # nav_msgs/Odometry topic giving poses for entries added online (empty = none). [ro]
+      odom_topic: ''
+      # Online: entries added less than this many seconds before the query are not searched. Range
+      # [0, 1e+09].
+      exclude_recent_s: 30.0
+      # Online: the newest N entries added online are not searched. Range [0, 1e+09].
+      exclude_recent_entries: 0
+      # Map file written at shutdown and by ~/save_map (empty: no save at shutdown, and ~/save_map
+      # writes map_path).
+      save_map_on_shutdown: ''
+      # Publish ~/match_image (query and best match side by side).
+      publish_match_image: false
+      # Seconds between /diagnostics messages. Range [0.01, 3600].
+      diagnostics_period: 1.0
+      # Largest accepted image (width x height); bigger messages are rejected as 'huge'. Range [1,
+      # 1e+09].
+      max_image_pixels: 50000000
+    backbone:
+      # onnx (any ONNX graph), dinov2 (HF dir / hub id or official .pth), tiny-random. One of:
+      # dinov2, onnx, tiny-random. [ro]
+      kind: 'onnx'
+      # .onnx file, HF-format directory or hub id, or a facebookresearch .pth checkpoint. [ro]
+      weights: ''
+      # DINOv2 size: vits14, vitb14, vitl14, vitg14 (ignored by other kinds). One of: vits14,
+      # vitb14, vitl14, vitg14. [ro]
+      arch: 'vitb14'
+      # Layer names to read; empty means the backbone's default list. [ro]
+      layers: []
+      # Square input side in pixels (DINOv2: a multiple of 14). Range [8, 4096]. [ro]
+      image_size: 224
+      # Images per forward pass. Range [1, 1024]. [ro]
+      batch_size: 8
+      # CPU threads for the backbone (0 = library default). Range [0, 1024]. [ro]
+      threads: 0
+    vdna:
+      # Histogram bins per neuron (paper: 500). Range [2, 100000]. [ro]
+      bins: 500
+      # Frames per window (paper: L = 5). Range [1, 10000]. [ro]
+      seq_len: 5
+      # Calibration range expansion around the measured [min, max] (VDNA convention: 1.2). Range [1,
+      # 100]. [ro]
+      range_scale: 1.2
+      # Calibration artefact path (empty: calibrate on the fly where a tool allows it). [ro]
+      calibration: ''
+    descriptor:
+      # Method name, e.g. vdna-pr, vdna-quantile; see vdna_pr_ros.methods. [ro]
+      method: 'vdna-quantile'
+      # Encoder checkpoint for vdna-pr methods. [ro]
+      checkpoint: ''
+      # Neuron selection: all, a layer index 12, a range 9:12, or layer names. [ro]
+      selection: 'all'
+      # Quantiles per neuron for the training-free quantile encoder. Range [1, 10000]. [ro]
+      quantiles: 4

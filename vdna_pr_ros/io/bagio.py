@@ -1,0 +1,161 @@
+"""Open ROS 1 / ROS 2 bags with rosbags, pick topics, and turn reader failures into SourceError."""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Iterator
+import functools
+from pathlib import Path
+from typing import Any
+
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import get_typestore, Stores
+
+from vdna_pr_ros.errors import DecodeError, SourceError, VdnaPrError
+from vdna_pr_ros.io.images import decode_error
+
+ROS2_SUFFIXES = ('.db3', '.mcap')
+
+
+@functools.lru_cache(maxsize=None)
+def typestore(store: str = 'ROS2_JAZZY') -> Any:
+    """Return a shared rosbags typestore, by ``Stores`` member name (default ROS2_JAZZY)."""
+    return get_typestore(getattr(Stores, store))
+
+
+def bag_paths(path: str | Path) -> list[Path] | None:
+    """Return what AnyReader should open for ``path``, or None if it is not a bag.
+
+    A ``.db3``/``.mcap`` file that its folder's ``metadata.yaml`` lists opens the whole folder
+    (all split files); a bare storage file is read on its own.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return [path] if (path / 'metadata.yaml').is_file() else None
+    if path.suffix == '.bag':
+        return [path]
+    if path.suffix in ROS2_SUFFIXES:
+        meta = path.parent / 'metadata.yaml'
+        if meta.is_file() and path.name in meta.read_text(errors='replace'):
+            return [path.parent]
+        return [path]
+    return None
+
+
+def header_stamp_ns(msg: Any, fallback_ns: int) -> int:
+    """Return a message's header stamp in ns, or ``fallback_ns`` when it is zero or absent."""
+    stamp = getattr(getattr(msg, 'header', None), 'stamp', None)
+    if stamp is None:
+        return int(fallback_ns)
+    ns = int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+    return ns if ns != 0 else int(fallback_ns)
+
+
+def _describe(topics: dict[str, tuple[str, int]]) -> str:
+    return ', '.join(f'{t!r} ({m}, {n} msgs)' for t, (m, n) in sorted(topics.items())) or 'none'
+
+
+class Bag:
+    """An open bag: topic table, topic picking, and message iteration with wrapped errors."""
+
+    def __init__(self, path: str | Path) -> None:
+        """Open the bag at ``path`` (a ROS 2 folder or storage file, or a ROS 1 ``.bag``)."""
+        self.path = Path(path)
+        paths = bag_paths(self.path)
+        if paths is None:
+            raise SourceError(
+                f'{str(self.path)!r} is not a bag: expected a ROS 2 bag folder (with '
+                f'metadata.yaml), a .db3/.mcap file, or a ROS 1 .bag file')
+        self.kind = 'rosbag1' if paths[0].suffix == '.bag' else 'rosbag2'
+        try:
+            self.reader = AnyReader(paths, default_typestore=typestore())
+            self.reader.open()
+        except VdnaPrError:
+            raise
+        except Exception as err:  # rosbags, sqlite3, struct and OSError all signal bad files
+            raise SourceError(
+                f'cannot read bag {str(self.path)!r} ({type(err).__name__}: {err}); expected '
+                f'a complete, readable {self.kind} recording') from err
+        self.topics = {name: (info.msgtype or '?', int(info.msgcount))
+                       for name, info in self.reader.topics.items()}
+
+    def close(self) -> None:
+        """Close the underlying reader."""
+        if self.reader.stack is not None:
+            self.reader.close()
+
+    def __enter__(self) -> Bag:
+        """Return the open bag."""
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        """Close the bag."""
+        self.close()
+
+    def pick_topic(self, topic: str | None, msgtypes: Collection[str],
+                   what: str) -> tuple[str, str]:
+        """Return ``(topic, msgtype)``: the named topic, or the only one of ``msgtypes``."""
+        wanted = {t: v for t, v in self.topics.items() if v[0] in msgtypes}
+        if topic is not None:
+            if topic not in self.topics:
+                raise SourceError(
+                    f'{str(self.path)!r} has no topic {topic!r}; available topics: '
+                    f'{_describe(self.topics)}')
+            if topic not in wanted:
+                raise SourceError(
+                    f'{str(self.path)!r}: topic {topic!r} is a {self.topics[topic][0]}, not one '
+                    f'of the {what} types ({", ".join(sorted(msgtypes))}); {what} topics: '
+                    f'{_describe(wanted)}')
+            return topic, wanted[topic][0]
+        if len(wanted) == 1:
+            topic = next(iter(wanted))
+            return topic, wanted[topic][0]
+        if not wanted:
+            raise SourceError(
+                f'{str(self.path)!r} has no {what} topic ({", ".join(sorted(msgtypes))}); '
+                f'topics: {_describe(self.topics)}')
+        raise SourceError(
+            f'{str(self.path)!r} has {len(wanted)} {what} topics, choose one with topic=...: '
+            f'{_describe(wanted)}')
+
+    def raw_messages(self, topic: str) -> Iterator[tuple[int, int, Any]]:
+        """Yield ``(n, receive_ns, rawdata)`` of one topic; a damaged bag raises SourceError."""
+        conns = [c for c in self.reader.connections if c.topic == topic]
+        n = 0
+        try:
+            for _, recv_ns, raw in self.reader.messages(connections=conns):
+                yield n, int(recv_ns), raw
+                n += 1
+        except VdnaPrError:
+            raise
+        except Exception as err:  # damaged chunks surface from deep inside rosbags
+            raise SourceError(
+                f'bag {str(self.path)!r} is truncated or damaged: reading {topic!r} failed after '
+                f'{n} messages ({type(err).__name__}: {err})') from err
+
+    def deserialize(self, raw: Any, msgtype: str, source: str) -> Any:
+        """Deserialize one message; a bad one raises DecodeError (reason 'deserialize')."""
+        try:
+            return self.reader.deserialize(raw, msgtype)
+        except Exception as err:  # rosbags raises several types for malformed payloads
+            raise decode_error(
+                'deserialize', f'{source}: cannot deserialize {msgtype} ({err})') from err
+
+    def messages(self, topic: str) -> Iterator[tuple[int, int, Any]]:
+        """Yield ``(n, receive_ns, message)``; a message that cannot be read raises SourceError."""
+        msgtype = self.topics[topic][0]
+        for n, recv_ns, raw in self.raw_messages(topic):
+            try:
+                yield n, recv_ns, self.deserialize(raw, msgtype, f'{self.path}:{topic}#{n}')
+            except DecodeError as err:
+                raise SourceError(str(err)) from err
+
+
+def open_bag(path: str | Path) -> Bag:
+    """Open a bag (usable as a context manager)."""
+    return Bag(path)
+
+
+def list_topics(path: str | Path, msgtypes: Collection[str]) -> dict[str, tuple[str, int]]:
+    """Return ``{topic: (msgtype, count)}`` for the topics of ``path`` whose type is wanted."""
+    with open_bag(path) as bag:
+        return {t: v for t, v in bag.topics.items() if v[0] in msgtypes}

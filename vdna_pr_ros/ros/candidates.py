@@ -1,0 +1,212 @@
+"""The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
+
+There is no standard ROS message for place-recognition candidates, so the node publishes one
+JSON object per processed window. Version 1 (``schema_version: 1``)::
+
+    {
+      "schema": "vdna_pr_ros/candidates",
+      "schema_version": 1,
+      "header": {"stamp": {"sec": 1600000012, "nanosec": 250000000},
+                 "stamp_ns": 1600000012250000000, "frame_id": "camera"},
+      "window": {"length": 5, "stamps_ns": [...5 ints, oldest first...]},
+      "map": {"id": "3f2a...", "version": 17, "size": 200, "searched": 200, "frame_id": "map"},
+      "method": "vdna-quantile",
+      "metric": "l2",
+      "accept_distance": 0.05,
+      "accepted": true,
+      "candidates": [
+        {"rank": 1, "entry": 49, "stamp_ns": 1600000012250000000, "distance": 0.031,
+         "accepted": true, "origin": "map",
+         "pose": {"position": {"x": 1.0, "y": 2.0, "z": 0.0},
+                  "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}},
+        ...
+      ],
+      "latency_ms": {"decode": 2.1, "backbone": 95.0, ..., "total": 130.2}
+    }
+
+Field meanings:
+
+* ``header``: the query image's header (the newest frame of the window).
+* ``window.stamps_ns``: header stamps of the window's frames, oldest first.
+* ``map.id`` / ``map.version``: the map's identity and its revision (it grows by one with every
+  entry added online); ``map.size``: entries; ``map.searched``: entries the query could match
+  (online loop closure leaves out the recent past).
+* ``candidates``: best first, at most ``node.top_k``; ``entry`` is the map entry index,
+  ``stamp_ns`` the stamp of that entry's newest frame, ``distance`` the L2 distance between
+  descriptors (``metric``), ``origin`` ``"map"`` (prebuilt) or ``"online"`` (added by this
+  node), ``pose`` the entry's pose in ``map.frame_id`` or null when unknown.
+* ``accepted``: the best candidate's distance is <= ``accept_distance``; each candidate carries
+  its own flag. ``candidates`` is empty while no entry is searchable.
+* ``latency_ms``: processing time per stage, from the message's arrival in the node to the
+  publication of this document (``total``).
+
+A later, incompatible change increments ``schema_version``; consumers should check it.
+:data:`JSON_SCHEMA` is the same contract as a JSON Schema (draft 2020-12) document, and
+:func:`validate` checks a parsed document against it without third-party packages.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any, Sequence
+
+SCHEMA_NAME = 'vdna_pr_ros/candidates'
+SCHEMA_VERSION = 1
+ORIGINS = ('map', 'online')
+
+_INT = {'type': 'integer'}
+_NUM = {'type': 'number'}
+_STR = {'type': 'string'}
+_XYZ = {'type': 'object', 'required': ['x', 'y', 'z'],
+        'properties': {'x': _NUM, 'y': _NUM, 'z': _NUM}}
+_XYZW = {'type': 'object', 'required': ['x', 'y', 'z', 'w'],
+         'properties': {'x': _NUM, 'y': _NUM, 'z': _NUM, 'w': _NUM}}
+_POSE = {'type': ['object', 'null'], 'required': ['position', 'orientation'],
+         'properties': {'position': _XYZ, 'orientation': _XYZW}}
+_CANDIDATE = {
+    'type': 'object',
+    'required': ['rank', 'entry', 'stamp_ns', 'distance', 'accepted', 'origin', 'pose'],
+    'properties': {'rank': {'type': 'integer', 'minimum': 1},
+                   'entry': {'type': 'integer', 'minimum': 0}, 'stamp_ns': _INT,
+                   'distance': {'type': 'number', 'minimum': 0}, 'accepted': {'type': 'boolean'},
+                   'origin': {'enum': list(ORIGINS)}, 'pose': _POSE}}
+
+#: The v1 contract as a JSON Schema document (for consumers that use a validator library).
+JSON_SCHEMA: dict = {
+    '$schema': 'https://json-schema.org/draft/2020-12/schema',
+    'title': 'vdna_pr_ros place-recognition candidates',
+    'type': 'object',
+    'required': ['schema', 'schema_version', 'header', 'window', 'map', 'method', 'metric',
+                 'accept_distance', 'accepted', 'candidates', 'latency_ms'],
+    'properties': {
+        'schema': {'const': SCHEMA_NAME},
+        'schema_version': {'const': SCHEMA_VERSION},
+        'header': {'type': 'object', 'required': ['stamp', 'stamp_ns', 'frame_id'],
+                   'properties': {'stamp': {'type': 'object', 'required': ['sec', 'nanosec'],
+                                            'properties': {'sec': _INT, 'nanosec': _INT}},
+                                  'stamp_ns': _INT, 'frame_id': _STR}},
+        'window': {'type': 'object', 'required': ['length', 'stamps_ns'],
+                   'properties': {'length': {'type': 'integer', 'minimum': 1},
+                                  'stamps_ns': {'type': 'array', 'items': _INT}}},
+        'map': {'type': 'object', 'required': ['id', 'version', 'size', 'searched', 'frame_id'],
+                'properties': {'id': _STR, 'version': _INT,
+                               'size': {'type': 'integer', 'minimum': 0},
+                               'searched': {'type': 'integer', 'minimum': 0},
+                               'frame_id': _STR}},
+        'method': _STR,
+        'metric': {'const': 'l2'},
+        'accept_distance': {'type': 'number', 'minimum': 0},
+        'accepted': {'type': 'boolean'},
+        'candidates': {'type': 'array', 'items': _CANDIDATE},
+        'latency_ms': {'type': 'object', 'additionalProperties': _NUM},
+    },
+}
+
+
+def stamp_dict(stamp_ns: int) -> dict:
+    """Split nanoseconds into a ``builtin_interfaces/Time``-like ``{sec, nanosec}``."""
+    return {'sec': int(stamp_ns) // 1_000_000_000, 'nanosec': int(stamp_ns) % 1_000_000_000}
+
+
+def pose_dict(pose: Sequence[float] | None) -> dict | None:
+    """``[x, y, z]`` or ``[x, y, z, qx, qy, qz, qw]`` to the schema's pose, None when unknown."""
+    if pose is None:
+        return None
+    values = [float(v) for v in pose]
+    if len(values) < 3 or not all(math.isfinite(v) for v in values[:3]):
+        return None
+    quat = values[3:7] if len(values) >= 7 and all(map(math.isfinite, values[3:7])) \
+        else [0.0, 0.0, 0.0, 1.0]
+    return {'position': dict(zip('xyz', values[:3])), 'orientation': dict(zip('xyzw', quat))}
+
+
+def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
+                  map_info: dict, method: str, accept_distance: float,
+                  candidates: Sequence[dict], latency_ms: dict) -> dict:
+    """Assemble a v1 document; ``candidates`` hold entry, stamp_ns, distance, origin, pose."""
+    ranked = []
+    for rank, cand in enumerate(candidates, start=1):
+        distance = float(cand['distance'])
+        ranked.append({'rank': rank, 'entry': int(cand['entry']),
+                       'stamp_ns': int(cand['stamp_ns']), 'distance': distance,
+                       'accepted': distance <= accept_distance, 'origin': cand['origin'],
+                       'pose': pose_dict(cand.get('pose'))})
+    return {
+        'schema': SCHEMA_NAME, 'schema_version': SCHEMA_VERSION,
+        'header': {'stamp': stamp_dict(stamp_ns), 'stamp_ns': int(stamp_ns),
+                   'frame_id': str(frame_id)},
+        'window': {'length': len(window_stamps), 'stamps_ns': [int(s) for s in window_stamps]},
+        'map': {key: map_info[key] for key in ('id', 'version', 'size', 'searched', 'frame_id')},
+        'method': str(method), 'metric': 'l2', 'accept_distance': float(accept_distance),
+        'accepted': bool(ranked) and ranked[0]['accepted'],
+        'candidates': ranked,
+        'latency_ms': {k: round(float(v), 3) for k, v in latency_ms.items()},
+    }
+
+
+def dumps(doc: dict) -> str:
+    """Serialise a document compactly (what goes into ``std_msgs/String.data``)."""
+    return json.dumps(doc, separators=(',', ':'), allow_nan=False)
+
+
+_TYPES = {'integer': int, 'number': (int, float), 'string': str, 'boolean': bool,
+          'object': dict, 'array': list, 'null': type(None)}
+
+
+def _type_ok(value: Any, names: str | list) -> bool:
+    for name in [names] if isinstance(names, str) else names:
+        if name in ('integer', 'number') and isinstance(value, bool):
+            continue
+        if isinstance(value, _TYPES[name]):
+            return name != 'number' or math.isfinite(value)
+    return False
+
+
+def _check(value: Any, schema: dict, where: str) -> None:
+    if 'const' in schema and value != schema['const']:
+        raise ValueError(f'{where}: expected {schema["const"]!r}, got {value!r}')
+    if 'enum' in schema and value not in schema['enum']:
+        raise ValueError(f'{where}: expected one of {schema["enum"]}, got {value!r}')
+    if 'type' in schema and not _type_ok(value, schema['type']):
+        raise ValueError(f'{where}: expected {schema["type"]}, got {value!r}')
+    if 'minimum' in schema and value < schema['minimum']:
+        raise ValueError(f'{where}: expected >= {schema["minimum"]}, got {value!r}')
+    if isinstance(value, dict):
+        missing = [key for key in schema.get('required', []) if key not in value]
+        if missing:
+            raise ValueError(f'{where}: missing key(s) {missing}')
+        for key, sub in schema.get('properties', {}).items():
+            if key in value:
+                _check(value[key], sub, f'{where}.{key}')
+        extra = schema.get('additionalProperties')
+        if extra is not None:
+            for key, item in value.items():
+                _check(item, extra, f'{where}.{key}')
+    if isinstance(value, list) and 'items' in schema:
+        for i, item in enumerate(value):
+            _check(item, schema['items'], f'{where}[{i}]')
+
+
+def validate(doc: Any) -> dict:
+    """Check a parsed document against :data:`JSON_SCHEMA`; raise ValueError naming the field."""
+    if isinstance(doc, dict) and doc.get('schema_version') != SCHEMA_VERSION:
+        raise ValueError(f'schema_version {doc.get("schema_version")!r} is not supported; this '
+                         f'reader understands version {SCHEMA_VERSION}')
+    _check(doc, JSON_SCHEMA, 'candidates')
+    ranks = [c['rank'] for c in doc['candidates']]
+    if ranks != list(range(1, len(ranks) + 1)):
+        raise ValueError(f'candidates: ranks {ranks} are not 1, 2, ...')
+    distances = [c['distance'] for c in doc['candidates']]
+    if distances != sorted(distances):
+        raise ValueError(f'candidates: distances {distances} are not ascending')
+    return doc
+
+
+def parse(text: str) -> dict:
+    """Parse and validate the ``data`` of one ``~/candidates`` message."""
+    try:
+        doc = json.loads(text)
+    except ValueError as err:
+        raise ValueError(f'candidates message is not JSON: {err}') from err
+    return validate(doc)

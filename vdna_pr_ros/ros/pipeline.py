@@ -1,0 +1,163 @@
+"""What the node does with one decoded frame, without any ROS: window, descriptor, search, add.
+
+:class:`Pipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone, calibration,
+method, map) and fails fast with a :class:`~vdna_pr_ros.errors.VdnaPrError` whose message says
+what to fix. :meth:`Pipeline.process` returns a :class:`Result` for every full window: the ranked
+candidates among the searchable map entries and, in online loop-closure mode, whether the window
+was added to the map.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vdna_pr_ros.backbones import build_backbone
+from vdna_pr_ros.config import Config
+from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.features import FrameEncoder
+from vdna_pr_ros.methods import build_method, Method
+from vdna_pr_ros.ros.live_map import LiveMap
+from vdna_pr_ros.streaming import StageTimer, StreamingDescriber
+from vdna_pr_ros.vdna.calibration import Calibration
+
+LOG = logging.getLogger(__name__)
+#: Thumbnail size (width, height) kept per online entry for ~/match_image.
+THUMB = (160, 120)
+
+
+@dataclass
+class Result:
+    """One processed full window."""
+
+    stamp_ns: int
+    window_stamps: list[int]
+    #: Best first: dicts with entry, stamp_ns, distance, origin, pose.
+    candidates: list[dict]
+    #: Entries the query could match.
+    searched: int
+    added: bool = False
+    timings: dict = field(default_factory=dict)
+
+
+def load_calibration(cfg: Config, map_calibration: Calibration | None) -> Calibration:
+    """The calibration named by ``vdna.calibration``, else the one the map carries."""
+    if cfg.vdna.calibration:
+        calib = Calibration.load(cfg.vdna.calibration)
+    elif map_calibration is not None:
+        calib = map_calibration
+    else:
+        raise ConfigError(
+            'no calibration: set vdna.calibration to a calibration file from '
+            'vdna-pr-calibrate / vdna-pr-map (or use a map that stores its calibration)')
+    if calib.bins != cfg.vdna.bins:
+        LOG.info('calibration has %d bins; vdna.bins=%d re-bins it', calib.bins, cfg.vdna.bins)
+        calib = calib.with_bins(cfg.vdna.bins)
+    return calib
+
+
+def build_live_method(cfg: Config, calibration: Calibration) -> Method:
+    """The descriptor method, refusing pure matchers (they cannot search a map live)."""
+    method = build_method(cfg.descriptor, calibration.meta())
+    if not method.has_descriptor:
+        raise ConfigError(
+            f'descriptor.method {cfg.descriptor.method!r} is a matcher without descriptors; '
+            'the node needs a descriptor method such as vdna-quantile or vdna-pr')
+    return method
+
+
+class Pipeline:
+    """Backbone -> streaming window -> descriptor -> map search (-> online add)."""
+
+    def __init__(self, cfg: Config) -> None:
+        """Load the map, calibration, backbone and method named by ``cfg`` (fails fast)."""
+        self.cfg = cfg
+        node = cfg.node
+        if not node.map_path and not node.online:
+            raise ConfigError(
+                'node.map_path is empty and node.online is false: give a map from vdna-pr-map, '
+                'or set node.online:=true to build one while driving')
+        stored = LiveMap.read(node.map_path) if node.map_path else None
+        self.calibration = load_calibration(cfg, stored.calibration if stored else None)
+        self.backbone = build_backbone(cfg.backbone)
+        self.method = build_live_method(cfg, self.calibration)
+        self.encoder = FrameEncoder(self.backbone, self.calibration, self.method.local_layer)
+        expected = self.method.describe()
+        if stored is not None:
+            stored.check(expected)
+            self.map = stored
+        else:
+            self.map = LiveMap.empty(expected, self.calibration)
+        self.describer = StreamingDescriber(self.encoder, self.method, cfg.vdna.seq_len,
+                                            int(node.max_frame_gap * 1e9))
+        self.adding = node.online
+        self._windows = 0
+        self._last_added_pose: np.ndarray | None = None
+        self.thumbs: dict[int, np.ndarray] = {}
+
+    # -- configuration that may change while running ----------------------------------------
+    def update(self, cfg: Config) -> None:
+        """Apply changed dynamic parameters."""
+        self.cfg = cfg
+        self.describer.window.max_gap_ns = int(cfg.node.max_frame_gap * 1e9)
+
+    def warm_up(self, size: tuple[int, int] = (480, 640)) -> None:
+        """Run the backbone once so that the first real frame meets a warm model."""
+        self.backbone.forward([np.zeros(size + (3,), np.uint8)])
+
+    def reset_window(self) -> None:
+        """Empty the sliding window (the next L frames start a new sequence)."""
+        self.describer.window.reset()
+
+    # -- one frame --------------------------------------------------------------------------
+    def process(self, rgb: np.ndarray, stamp_ns: int, pose: np.ndarray | None = None,
+                timer: StageTimer | None = None) -> Result | None:
+        """Push one frame; return the window's candidates once the window is full."""
+        timer = timer or StageTimer()
+        desc, _ = self.describer.push(rgb, stamp_ns, timer)
+        if desc is None:
+            return None
+        node = self.cfg.node
+        query = desc.numpy()[None]
+        searched = self.map.searchable(stamp_ns, int(node.exclude_recent_s * 1e9),
+                                       node.exclude_recent_entries)
+        candidates = self.map.search(query, node.top_k, searched)
+        timer.lap('search')
+        window_stamps = self.describer.window.stamps()
+        added = self._maybe_add(query, window_stamps, pose, rgb)
+        timer.lap('add')
+        return Result(int(stamp_ns), window_stamps, candidates, searched, added, timer.stages)
+
+    def _maybe_add(self, query: np.ndarray, window_stamps: list[int],
+                   pose: np.ndarray | None, rgb: np.ndarray) -> bool:
+        if not self.adding:
+            return False
+        self._windows += 1
+        node = self.cfg.node
+        if node.add_every_metres > 0 and pose is not None:
+            last = self._last_added_pose
+            if last is not None and np.linalg.norm(pose[:3] - last[:3]) < node.add_every_metres:
+                return False
+        elif (self._windows - 1) % node.add_every:
+            return False
+        entry = self.map.add(query, window_stamps, pose)
+        if pose is not None:
+            self._last_added_pose = pose
+        if node.publish_match_image:
+            self.thumbs[entry] = cv2.resize(rgb, THUMB, interpolation=cv2.INTER_AREA)
+        return True
+
+    def thumbnail(self, entry: int) -> np.ndarray | None:
+        """RGB image of a map entry for ~/match_image, when one is stored."""
+        thumb = self.thumbs.get(entry)
+        return thumb if thumb is not None else self.map.thumbnail(entry)
+
+    def save_map(self, path: str | Path) -> int:
+        """Write the map (prebuilt plus online entries) atomically; return its size."""
+        self.map.save(path)
+        return len(self.map)
+

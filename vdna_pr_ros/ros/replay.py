@@ -1,0 +1,247 @@
+"""Replay a bag's images into a running node over DDS and collect its candidates.
+
+Used by the demo (``vdna-pr-demo``), the benchmark and the cross-process tests: messages are
+read from the bag as stored (the CDR bytes rosbag2 recorded) and published by a real rclpy
+publisher at a controlled rate, while a subscriber gathers ``~/candidates`` and
+``/diagnostics`` in a background executor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import os
+from pathlib import Path
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
+
+from vdna_pr_ros.errors import SourceError
+from vdna_pr_ros.io import bagio
+from vdna_pr_ros.io.sources import IMAGE_TYPES
+from vdna_pr_ros.ros import candidates as cand
+from vdna_pr_ros.ros import messages
+
+#: Environment that keeps DDS traffic on this machine (shared memory, localhost discovery).
+LOCAL_DDS = {'FASTDDS_BUILTIN_TRANSPORTS': 'SHM', 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'LOCALHOST'}
+
+
+@dataclass
+class BagImages:
+    """The image messages of one bag topic, deserialized into rclpy messages, in bag order."""
+
+    topic: str
+    msgtype: str
+    messages: list[Any]
+    stamps_ns: list[int]
+
+    @property
+    def transport(self) -> str:
+        """``raw`` or ``compressed`` (the node's ``node.image_transport``)."""
+        return 'compressed' if self.msgtype.endswith('CompressedImage') else 'raw'
+
+
+def read_bag_images(path: str | Path, topic: str | None = None,
+                    limit: int | None = None) -> BagImages:
+    """Read the image messages of ``topic`` (the only image topic when None) from a bag."""
+    with bagio.open_bag(path) as bag:
+        topic, msgtype = bag.pick_topic(topic, IMAGE_TYPES, 'image')
+        msgs, stamps = [], []
+        for n, recv_ns, raw in bag.raw_messages(topic):
+            if limit is not None and n >= limit:
+                break
+            try:
+                msg = messages.from_bag(raw, msgtype)
+            except Exception as err:  # rclpy raises plain exceptions for bad CDR
+                raise SourceError(f'{path}: message {n} of {topic!r} is not a valid {msgtype} '
+                                  f'({err})') from err
+            msgs.append(msg)
+            stamps.append(messages.time_to_ns(msg.header.stamp) or recv_ns)
+    if not msgs:
+        raise SourceError(f'{path}: topic {topic!r} holds no messages')
+    return BagImages(topic, msgtype, msgs, stamps)
+
+
+def dds_env(domain_id: int, base: dict | None = None) -> dict:
+    """Environment for a child process on ``domain_id`` with local-only DDS."""
+    env = dict(os.environ if base is None else base)
+    env.update(LOCAL_DDS)
+    env['ROS_DOMAIN_ID'] = str(int(domain_id))
+    return env
+
+
+def node_command(params_file: str | Path | None = None, overrides: dict | None = None,
+                 executable: str | None = None) -> list[str]:
+    """Command line that starts the node (``python -m`` unless an executable is given)."""
+    cmd = [executable] if executable else [sys.executable, '-m', 'vdna_pr_ros.ros.vpr_node']
+    cmd.append('--ros-args')
+    if params_file:
+        cmd += ['--params-file', str(params_file)]
+    for key, value in (overrides or {}).items():
+        if isinstance(value, bool):
+            value = 'true' if value else 'false'
+        cmd += ['-p', f'{key}:={value}']
+    return cmd
+
+
+def start_node(cmd: Sequence[str], domain_id: int, log_path: str | Path,
+               cwd: str | Path | None = None) -> subprocess.Popen:
+    """Start the node as a child process logging to ``log_path``."""
+    log = open(log_path, 'wb')
+    env = dds_env(domain_id)
+    env.setdefault('PYTHONUNBUFFERED', '1')
+    try:
+        return subprocess.Popen(list(cmd), stdout=log, stderr=subprocess.STDOUT, env=env,
+                                cwd=cwd)
+    finally:
+        log.close()
+
+
+class LiveClient:
+    """A publisher of images and a subscriber of the node's outputs, in this process."""
+
+    def __init__(self, image_topic: str, transport: str, node_name: str = '/vpr_node',
+                 domain_id: int | None = None, name: str = 'vpr_replay') -> None:
+        """Create the client node on its own context (``domain_id`` None: ROS_DOMAIN_ID)."""
+        self.context = Context()
+        kwargs = {} if domain_id is None else {'domain_id': int(domain_id)}
+        rclpy.init(context=self.context, signal_handler_options=SignalHandlerOptions.NO,
+                   **kwargs)
+        self.node = rclpy.create_node(name, context=self.context)
+        reliable = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
+                              reliability=QoSReliabilityPolicy.RELIABLE)
+        self.publisher = self.node.create_publisher(messages.IMAGE_CLASSES[transport],
+                                                    image_topic, reliable)
+        self.docs: list[dict] = []
+        self.arrivals: list[float] = []
+        self.invalid: list[str] = []
+        self.diagnostics: list[dict[str, str]] = []
+        self.on_candidates: Callable[[dict], None] | None = None
+        self._lock = threading.Lock()
+        deep = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=1000,
+                          reliability=QoSReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(messages.String, f'{node_name}/candidates',
+                                      self._on_candidates, deep)
+        self.node.create_subscription(messages.DiagnosticArray, '/diagnostics',
+                                      self._on_diagnostics, 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            self.executor.spin()
+        except Exception:  # the context was shut down under the executor
+            pass
+
+    def _on_candidates(self, msg: Any) -> None:
+        arrival = time.time()
+        try:
+            doc = cand.parse(msg.data)
+        except ValueError as err:
+            with self._lock:
+                self.invalid.append(str(err))
+            return
+        with self._lock:
+            self.docs.append(doc)
+            self.arrivals.append(arrival)
+        if self.on_candidates is not None:
+            self.on_candidates(doc)
+
+    def _on_diagnostics(self, msg: Any) -> None:
+        with self._lock:
+            self.diagnostics.append(messages.diagnostic_values(msg))
+
+    def wait_for_node(self, process: subprocess.Popen | None = None,
+                      timeout: float = 120.0) -> None:
+        """Block until the node subscribes to the image topic (it does so once ready)."""
+        deadline = time.monotonic() + timeout
+        while self.publisher.get_subscription_count() == 0:
+            if process is not None and process.poll() is not None:
+                raise RuntimeError(f'the node exited with code {process.returncode} before '
+                                   'subscribing to the image topic')
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'no subscriber on {self.publisher.topic_name} after '
+                                   f'{timeout} s')
+            time.sleep(0.05)
+        time.sleep(0.3)  # let the reliable candidates subscription match too
+
+    def publish(self, msg: Any, stamp_ns: int | None = None) -> None:
+        """Publish one image message, restamped when ``stamp_ns`` is given."""
+        if stamp_ns is not None:
+            msg.header.stamp = messages.ns_to_time(stamp_ns)
+        self.publisher.publish(msg)
+
+    def play(self, msgs: Sequence[Any], rate_hz: float, restamp: bool = False,
+             stamp_offset_ns: int = 0, on_sent: Callable[[int, int], None] | None = None) -> float:
+        """Publish ``msgs`` at ``rate_hz`` (absolute schedule, no drift); return seconds taken.
+
+        ``restamp`` replaces each header stamp with the wall-clock time of publication (for
+        end-to-end latency); otherwise ``stamp_offset_ns`` is added to the recorded stamp.
+        ``on_sent(i, stamp_ns)`` is called after each message.
+        """
+        period = 1.0 / rate_hz
+        start = time.monotonic()
+        for i, msg in enumerate(msgs):
+            delay = start + i * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            stamp = time.time_ns() if restamp else messages.time_to_ns(msg.header.stamp) \
+                + stamp_offset_ns
+            original = msg.header.stamp
+            self.publish(msg, stamp)
+            msg.header.stamp = original
+            if on_sent is not None:
+                on_sent(i, stamp)
+        return time.monotonic() - start
+
+    def wait_for_docs(self, count: int, timeout: float) -> bool:
+        """Wait until ``count`` candidate documents arrived (True) or ``timeout`` s passed."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self.docs) >= count:
+                    return True
+            time.sleep(0.05)
+        return False
+
+    def wait_quiet(self, quiet_s: float, timeout: float) -> None:
+        """Wait until no candidates arrived for ``quiet_s`` seconds (or ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                last = self.arrivals[-1] if self.arrivals else 0.0
+            if time.time() - last >= quiet_s:
+                return
+            time.sleep(0.05)
+
+    def call(self, srv_type: Any, name: str, request: Any, timeout: float = 30.0) -> Any:
+        """Call a service of the node and return the response (raises TimeoutError)."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f'service {name} is not available')
+            future = client.call_async(request)
+            deadline = time.monotonic() + timeout
+            while not future.done():
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f'service {name} did not answer in {timeout} s')
+                time.sleep(0.02)
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self) -> None:
+        """Stop spinning and shut the client's context down."""
+        self.executor.shutdown(timeout_sec=2.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        self._thread.join(timeout=5.0)

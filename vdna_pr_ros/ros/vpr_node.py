@@ -1,0 +1,446 @@
+"""``ros2 run vdna_pr_ros vpr_node``: live loop-closure candidates from a camera topic.
+
+Topics
+    subscribes ``node.image_topic`` (``sensor_msgs/Image`` or ``CompressedImage``, see
+    ``node.image_transport``) and optionally ``node.odom_topic`` (``nav_msgs/Odometry``);
+    publishes ``~/candidates`` (``std_msgs/String``, JSON, see
+    :mod:`vdna_pr_ros.ros.candidates`), ``~/candidate_poses`` (``geometry_msgs/PoseArray``),
+    ``~/match_image`` (``sensor_msgs/Image``, when ``node.publish_match_image``) and
+    ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``).
+Services
+    ``~/save_map`` and ``~/reset_window`` (``std_srvs/Trigger``), ``~/enable_adding``
+    (``std_srvs/SetBool``).
+
+The image callback decodes the message and leaves it in a newest-only slot; a worker thread
+runs the backbone on the newest frame, so a slow backbone drops stale frames (counted) instead
+of building a queue.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+import logging
+import sys
+import threading
+import time
+from typing import Any
+
+import cv2
+import numpy as np
+import rclpy
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import (
+    qos_profile_sensor_data, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy)
+from rcl_interfaces.msg import SetParametersResult
+from std_srvs.srv import SetBool, Trigger
+
+from vdna_pr_ros.errors import ActivationError, DecodeError, VdnaPrError
+from vdna_pr_ros.ros import candidates as cand
+from vdna_pr_ros.ros import messages, params
+from vdna_pr_ros.ros.pipeline import Pipeline, Result
+from vdna_pr_ros.streaming import LatestSlot, StageTimer
+
+#: Frames whose stage timings feed the latency percentiles in /diagnostics.
+LATENCY_WINDOW = 200
+#: Seconds between two log lines about the same kind of problem.
+LOG_PERIOD_S = 10.0
+#: Odometry messages kept to look up the pose of a frame by stamp.
+ODOM_KEEP = 500
+#: An odometry pose further than this from a frame's stamp is not used (ns).
+ODOM_MAX_GAP_NS = 1_000_000_000
+
+
+@dataclass
+class Inbound:
+    """A decoded frame waiting for the worker."""
+
+    rgb: np.ndarray
+    stamp_ns: int
+    frame_id: str
+    received: float  # time.monotonic() at the start of the callback
+    decoded: float   # time.monotonic() once decoded
+    decode_s: float
+
+
+class RateLimitedLog:
+    """Log the first problem of each kind at once, then at most one summary per period."""
+
+    def __init__(self, logger: Any, period_s: float = LOG_PERIOD_S) -> None:
+        """Wrap an rclpy logger."""
+        self._logger = logger
+        self._period = period_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def warn(self, kind: str, text: str) -> None:
+        """Log ``text`` unless ``kind`` was logged less than a period ago (then count it)."""
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -1e18) < self._period:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return
+            self._last[kind] = now
+            hidden = self._suppressed.pop(kind, 0)
+        extra = f' ({hidden} more like this since the last report)' if hidden else ''
+        self._logger.warning(f'{text}{extra}')
+
+
+class Stats:
+    """Counters and recent stage timings for /diagnostics (updated from several threads)."""
+
+    def __init__(self) -> None:
+        """Start every counter at zero."""
+        self.lock = threading.Lock()
+        self.received = 0
+        self.processed = 0
+        self.windows = 0
+        self.throttled = 0
+        self.rejected: dict[str, int] = {}
+        self.added = 0
+        self.latency: deque[dict] = deque(maxlen=LATENCY_WINDOW)
+        self._last = (time.monotonic(), 0, 0)
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected message."""
+        with self.lock:
+            self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+    def rates(self) -> tuple[float, float]:
+        """Input and processed frames per second since the previous call."""
+        now = time.monotonic()
+        with self.lock:
+            then, received, processed = self._last
+            self._last = (now, self.received, self.processed)
+        dt = max(now - then, 1e-9)
+        return (self.received - received) / dt, (self.processed - processed) / dt
+
+    def percentiles(self) -> dict[str, float]:
+        """p50/p95 in ms of every stage over the recent frames."""
+        with self.lock:
+            rows = list(self.latency)
+        out = {}
+        for stage in sorted({k for row in rows for k in row}):
+            values = np.array([row[stage] for row in rows if stage in row]) * 1e3
+            out[f'latency_{stage}_p50_ms'] = float(np.percentile(values, 50))
+            out[f'latency_{stage}_p95_ms'] = float(np.percentile(values, 95))
+        return out
+
+
+class VprNode(Node):
+    """The place-recognition node (see the module docstring for its interface)."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        """Declare parameters, load map and model (raising VdnaPrError), then start."""
+        super().__init__('vpr_node', **kwargs)
+        self.cfg = params.declare(self)
+        node = self.cfg.node
+        self.log = RateLimitedLog(self.get_logger())
+        self.stats = Stats()
+        self.pipeline = Pipeline(self.cfg)
+        self.pipeline.warm_up()
+        self._lock = threading.RLock()  # the pipeline and the map
+        self._slot = LatestSlot()
+        self._last_stamp: int | None = None
+        self._odom: deque[tuple[int, np.ndarray]] = deque(maxlen=ODOM_KEEP)
+        self._odom_lock = threading.Lock()
+        self._create_interfaces()
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._work, name='vpr_worker', daemon=True)
+        self._worker.start()
+        # Subscribing last: a publisher that sees the subscription knows the node is ready.
+        image_qos = qos_profile_sensor_data if node.qos == 'sensor_data' else QoSProfile(
+            history=QoSHistoryPolicy.KEEP_LAST, depth=10,
+            reliability=QoSReliabilityPolicy.RELIABLE)
+        self._image_sub = self.create_subscription(
+            messages.IMAGE_CLASSES[node.image_transport], node.image_topic, self._on_image,
+            image_qos, callback_group=MutuallyExclusiveCallbackGroup())
+        info = self.pipeline.map
+        self.get_logger().info(
+            f'ready: {node.image_transport} images on {self._image_sub.topic_name!r}, map '
+            f'{node.map_path or "(empty)"} with {len(info)} entries, method '
+            f'{self.pipeline.method.name}, L={self.cfg.vdna.seq_len}, online adding '
+            f'{"on" if self.pipeline.adding else "off"}')
+
+    def _create_interfaces(self) -> None:
+        self.pub_candidates = self.create_publisher(messages.String, '~/candidates', 10)
+        self.pub_poses = self.create_publisher(messages.PoseArray, '~/candidate_poses', 10)
+        self.pub_match = self.create_publisher(messages.Image, '~/match_image', 2)
+        self.pub_diag = self.create_publisher(messages.DiagnosticArray, '/diagnostics', 10)
+        services = MutuallyExclusiveCallbackGroup()
+        self.create_service(Trigger, '~/save_map', self._srv_save_map, callback_group=services)
+        self.create_service(Trigger, '~/reset_window', self._srv_reset_window,
+                            callback_group=services)
+        self.create_service(SetBool, '~/enable_adding', self._srv_enable_adding,
+                            callback_group=services)
+        if self.cfg.node.odom_topic:
+            self.create_subscription(messages.Odometry, self.cfg.node.odom_topic, self._on_odom,
+                                     50, callback_group=MutuallyExclusiveCallbackGroup())
+        self._timer_group = MutuallyExclusiveCallbackGroup()
+        self._diag_timer = self.create_timer(self.cfg.node.diagnostics_period,
+                                             self._publish_diagnostics,
+                                             callback_group=self._timer_group)
+
+    # -- input ------------------------------------------------------------------------------
+    def _on_image(self, msg: Any) -> None:
+        received = time.monotonic()
+        with self.stats.lock:
+            self.stats.received += 1
+        try:
+            self._accept(msg, received)
+        except DecodeError as err:
+            reason = getattr(err, 'reason', 'decode')
+            self.stats.reject(reason)
+            self.log.warn(f'reject:{reason}', f'rejected image ({reason}): {err}')
+        except Exception as err:  # a bad message must never take the node down
+            self.stats.reject('error')
+            self.log.warn('reject:error', f'rejected image: {type(err).__name__}: {err}')
+
+    def _accept(self, msg: Any, received: float) -> None:
+        stamp = messages.time_to_ns(msg.header.stamp)
+        gap = self.cfg.node.min_stamp_gap
+        last = self._last_stamp
+        if gap > 0 and last is not None and 0 <= stamp - last < gap * 1e9:
+            with self.stats.lock:
+                self.stats.throttled += 1
+            return
+        t0 = time.monotonic()
+        rgb = messages.image_to_rgb(msg, f'{self._image_sub.topic_name} stamp {stamp}',
+                                    self.cfg.node.max_image_pixels)
+        decoded = time.monotonic()
+        self._last_stamp = stamp
+        if self._slot.put(Inbound(rgb, stamp, msg.header.frame_id, received, decoded,
+                                  decoded - t0)):
+            self.log.warn('dropped', 'dropping frames: the pipeline is slower than the input; '
+                          'it processes the newest frame (see dropped_frames in /diagnostics)')
+
+    def _on_odom(self, msg: Any) -> None:
+        with self._odom_lock:
+            self._odom.append(messages.odometry_pose(msg))
+
+    def _pose_at(self, stamp_ns: int) -> np.ndarray | None:
+        with self._odom_lock:
+            if not self._odom:
+                return None
+            stamps = np.fromiter((s for s, _ in self._odom), np.int64, len(self._odom))
+            i = int(np.abs(stamps - stamp_ns).argmin())
+            return self._odom[i][1] if abs(stamps[i] - stamp_ns) <= ODOM_MAX_GAP_NS else None
+
+    # -- worker -----------------------------------------------------------------------------
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            item = self._slot.get(timeout=0.2)
+            if item is None:
+                continue
+            try:
+                self._process(item)
+            except ActivationError as err:
+                self.stats.reject('nan')
+                self.log.warn('reject:nan', f'frame skipped: {err}')
+            except VdnaPrError as err:
+                self.stats.reject('pipeline')
+                self.log.warn('reject:pipeline', f'frame skipped: {err}')
+            except Exception as err:  # keep the node alive; report what broke
+                self.stats.reject('error')
+                self.log.warn('worker', f'frame skipped: {type(err).__name__}: {err}')
+
+    def _process(self, item: Inbound) -> None:
+        timer = StageTimer()
+        timer.stages['decode'] = item.decode_s
+        timer.stages['queue'] = time.monotonic() - item.decoded
+        with self._lock:
+            reset_before = dict(self.pipeline.describer.window.resets)
+            result = self.pipeline.process(item.rgb, item.stamp_ns, self._pose_at(item.stamp_ns),
+                                           timer)
+            resets = self.pipeline.describer.window.resets
+            map_info = self.pipeline.map.info(result.searched if result else 0,
+                                              self.cfg.node.map_frame)
+            thumb = None
+            if result is not None and result.candidates and self.cfg.node.publish_match_image:
+                thumb = self.pipeline.thumbnail(result.candidates[0]['entry'])
+        for reason, count in resets.items():
+            if count != reset_before[reason]:
+                self.log.warn(f'reset:{reason}', f'window restarted: stamp {item.stamp_ns} '
+                              + ('went backwards' if reason == 'backwards' else
+                                 f'is more than node.max_frame_gap={self.cfg.node.max_frame_gap}'
+                                 ' s after the previous frame'))
+        with self.stats.lock:
+            self.stats.processed += 1
+        if result is None:
+            return
+        self._publish(item, result, map_info, thumb, timer)
+
+    def _publish(self, item: Inbound, result: Result, map_info: dict,
+                 thumb: np.ndarray | None, timer: StageTimer) -> None:
+        node = self.cfg.node
+        latency = dict(timer.stages)
+        latency['total'] = time.monotonic() - item.received
+        doc = cand.make_document(
+            stamp_ns=result.stamp_ns, frame_id=item.frame_id, window_stamps=result.window_stamps,
+            map_info=map_info, method=self.pipeline.method.name,
+            accept_distance=node.accept_distance, candidates=result.candidates,
+            latency_ms={k: v * 1e3 for k, v in latency.items()})
+        self.pub_candidates.publish(messages.string(cand.dumps(doc)))
+        poses = [c['pose'] for c in result.candidates if c.get('pose') is not None]
+        if poses:
+            self.pub_poses.publish(messages.pose_array(poses, result.stamp_ns, node.map_frame))
+        if node.publish_match_image and result.candidates:
+            image = match_image(item.rgb, thumb, doc['candidates'][0])
+            self.pub_match.publish(messages.rgb_to_image(image, result.stamp_ns, item.frame_id))
+        timer.lap('publish')
+        latency['publish'] = timer.stages['publish']
+        latency['total'] = time.monotonic() - item.received
+        with self.stats.lock:
+            self.stats.windows += 1
+            self.stats.added += int(result.added)
+            self.stats.latency.append(latency)
+
+    # -- diagnostics ------------------------------------------------------------------------
+    def _publish_diagnostics(self) -> None:
+        input_hz, processed_hz = self.stats.rates()
+        with self.stats.lock:
+            rejected = dict(self.stats.rejected)
+            values = {'input_rate_hz': input_hz, 'processed_rate_hz': processed_hz,
+                      'received': self.stats.received, 'processed': self.stats.processed,
+                      'windows': self.stats.windows, 'dropped_frames': self._slot.dropped,
+                      'throttled_frames': self.stats.throttled,
+                      'rejected_messages': sum(rejected.values()),
+                      'added_online': self.stats.added}
+        values.update({f'rejected_{k}': v for k, v in sorted(rejected.items())})
+        with self._lock:
+            values['map_size'] = len(self.pipeline.map)
+            values['adding_enabled'] = self.pipeline.adding
+            resets = dict(self.pipeline.describer.window.resets)
+        values.update({f'window_resets_{k}': v for k, v in resets.items()})
+        values.update(self.stats.percentiles())
+        problems = values['dropped_frames'] + values['rejected_messages']
+        level = 'warn' if problems else 'ok'
+        message = (f'{processed_hz:.1f} Hz processed of {input_hz:.1f} Hz in; '
+                   f'{values["dropped_frames"]} dropped, {values["rejected_messages"]} rejected')
+        self.pub_diag.publish(messages.diagnostics(
+            self.get_clock().now().nanoseconds, f'{self.get_name()}: place recognition',
+            self.get_fully_qualified_name(), level, message, values))
+
+    # -- services ---------------------------------------------------------------------------
+    def _save_path(self) -> str:
+        return self.cfg.node.save_map_on_shutdown or self.cfg.node.map_path
+
+    def _srv_save_map(self, request: Any, response: Any) -> Any:
+        path = self._save_path()
+        if not path:
+            response.success = False
+            response.message = ('no path to save to: set node.save_map_on_shutdown (or start '
+                                'with node.map_path)')
+            return response
+        try:
+            with self._lock:
+                size = self.pipeline.save_map(path)
+        except (VdnaPrError, OSError) as err:
+            response.success, response.message = False, f'cannot save the map to {path}: {err}'
+            return response
+        response.success, response.message = True, f'saved {size} entries to {path}'
+        self.get_logger().info(response.message)
+        return response
+
+    def _srv_reset_window(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            self.pipeline.reset_window()
+        response.success, response.message = True, 'window emptied'
+        return response
+
+    def _srv_enable_adding(self, request: Any, response: Any) -> Any:
+        result = self.set_parameters([Parameter('node.online', value=bool(request.data))])[0]
+        response.success = result.successful
+        response.message = (f'adding to the map {"enabled" if request.data else "disabled"}'
+                            if result.successful else result.reason)
+        return response
+
+    # -- parameters -------------------------------------------------------------------------
+    def _validate_parameters(self, changed: list[Parameter]) -> SetParametersResult:
+        reason = params.check_changes(params.changes_from(changed), self.cfg)
+        return SetParametersResult(successful=reason is None, reason=reason or '')
+
+    def _apply_parameters(self, changed: list[Parameter]) -> None:
+        changes = params.changes_from(changed)
+        self.cfg = params.config_from_values(changes, self.cfg)
+        with self._lock:
+            self.pipeline.update(self.cfg)
+            if 'node.online' in changes:
+                self.pipeline.adding = self.cfg.node.online
+        if 'node.diagnostics_period' in changes:
+            self._diag_timer.cancel()
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = self.create_timer(self.cfg.node.diagnostics_period,
+                                                 self._publish_diagnostics,
+                                                 callback_group=self._timer_group)
+
+    # -- shutdown ---------------------------------------------------------------------------
+    def close(self) -> None:
+        """Stop the worker and save the map when ``node.save_map_on_shutdown`` is set."""
+        self._stop.set()
+        self._slot.close()
+        self._worker.join(timeout=30.0)
+        path = self.cfg.node.save_map_on_shutdown
+        if path:
+            with self._lock:
+                size = self.pipeline.save_map(path)
+            self.get_logger().info(f'saved the map ({size} entries) to {path}')
+
+
+def match_image(query: np.ndarray, match: np.ndarray | None, best: dict,
+                height: int = 240) -> np.ndarray:
+    """Query and best match side by side, labelled with the entry and its distance."""
+    def fit(img: np.ndarray) -> np.ndarray:
+        width = max(1, round(img.shape[1] * height / img.shape[0]))
+        return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+    left = fit(query)
+    right = fit(match) if match is not None else np.full((height, left.shape[1], 3), 64, np.uint8)
+    canvas = np.ascontiguousarray(np.hstack([left, right]))
+    colour = (0, 220, 0) if best['accepted'] else (230, 60, 60)
+    text = f'entry {best["entry"]}  d={best["distance"]:.3f}'
+    if match is None:
+        text += ' (no image stored)'
+    cv2.putText(canvas, 'query', (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 0), 2)
+    cv2.putText(canvas, text, (left.shape[1] + 8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, colour, 2)
+    return canvas
+
+
+def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C / SIGTERM; exit 0, or 2 with a message when start-up fails."""
+    logging.basicConfig(level=logging.INFO, format='[%(levelname)s] [%(name)s]: %(message)s')
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = VprNode()
+    except VdnaPrError as err:
+        print(f'[vpr_node] error: {err}', file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        rclpy.try_shutdown()
+        return 0
+    executor = MultiThreadedExecutor(num_threads=4)
+    executor.add_node(node)
+    try:
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        try:
+            node.close()
+        except (VdnaPrError, OSError) as err:
+            print(f'[vpr_node] error while shutting down: {err}', file=sys.stderr)
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
