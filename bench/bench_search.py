@@ -19,11 +19,16 @@ from __future__ import annotations
 
 import argparse
 import gc
+import os
 from pathlib import Path
 import sys
 import time
 
-import numpy as np
+# Idle OpenMP threads must sleep, not spin: on a shared CPU a spinning worker turns a 0.5 ms
+# single-query search into 5-10 ms. Set before faiss (and its OpenMP runtime) loads.
+os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

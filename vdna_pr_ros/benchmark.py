@@ -98,11 +98,15 @@ def _source_key(path: str, start: int, stop: int) -> str:
 
 def dataset_calibration(ds: DatasetSpec, backbone: Backbone, bins: int, range_scale: float,
                         cache: Path, batch_size: int) -> tuple[Calibration, str]:
-    """Load the dataset's calibration file, or calibrate on its map traverse (cached)."""
+    """Load the dataset's calibration file (bins and all), or calibrate on its map (cached)."""
     if ds.calibration:
         calib = Calibration.load(ds.calibration)
         calib.check_backbone(backbone)
-        return (calib if calib.bins == bins else calib.with_bins(bins)), ds.calibration
+        if calib.bins != bins:
+            # a trained encoder is tied to its calibration id: keep the file's bins
+            LOG.warning('%s: calibration %s has %d bins (config: %d); using %d', ds.name,
+                        ds.calibration, calib.bins, bins, calib.bins)
+        return calib, ds.calibration
     digest = hashlib.sha256(f'{backbone.backbone_id}|{bins}|{range_scale}'.encode())
     path = cache / f'calibration-{_source_key(ds.map, ds.start, ds.stop)}-' \
                    f'{digest.hexdigest()[:8]}.pt'
@@ -365,7 +369,7 @@ def _dataset_info(run: DatasetRun) -> dict:
     return {'map': ds.map, 'query': ds.query, 'tolerance': ds.tolerance, 'start': ds.start,
             'stop': ds.stop, 'frames': len(run.map_feats),
             'first_frame': run.map_feats.names[0], 'last_frame': run.map_feats.names[-1],
-            'calibration_id': run.calibration.calibration_id,
+            'calibration_id': run.calibration.calibration_id, 'bins': run.calibration.bins,
             'calibration_file': run.calibration_file,
             'calibration_source': run.calibration.source,
             'local_layer': run.map_feats.meta.get('local_layer'), **run.seconds}

@@ -115,7 +115,7 @@ def dataset_lines(results: dict) -> list[str]:
         lines.append(
             f'- **{name}**: map `{info["map"]}`, queries `{info["query"]}`, '
             f'{info["frames"]} frames each ({info["first_frame"]} .. {info["last_frame"]}), '
-            f'positives within +-{info["tolerance"]} frames; calibration '
+            f'positives within +-{info["tolerance"]} frames; {info["bins"]} bins, calibration '
             f'`{info["calibration_id"]}` ({info["calibration_source"]}); features '
             f'{info["map_features_s"] + info["query_features_s"]:.0f} s')
     return lines
@@ -125,7 +125,7 @@ def markdown(spec: BenchSpec, results: dict, command: str = '') -> str:
     """The whole ``table.md``."""
     cfg = spec.config
     lines = ['# VDNA-PR benchmark', '',
-             f'Backbone `{results["backbone_id"]}`, {cfg.vdna.bins} bins, window length '
+             f'Backbone `{results["backbone_id"]}`, window length '
              f'L = {cfg.vdna.seq_len} unless the row says otherwise. Recall@N in % of the '
              'queries with a positive.', ''] + dataset_lines(results) + [''] \
         + main_table(spec, results)

@@ -41,7 +41,7 @@ from std_srvs.srv import SetBool, Trigger
 from vdna_pr_ros.errors import ActivationError, DecodeError, VdnaPrError
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import messages, params
-from vdna_pr_ros.ros.pipeline import Pipeline, Result
+from vdna_pr_ros.ros.live import LivePipeline, Result
 from vdna_pr_ros.streaming import LatestSlot, StageTimer
 
 #: Frames whose stage timings feed the latency percentiles in /diagnostics.
@@ -141,7 +141,7 @@ class VprNode(Node):
         node = self.cfg.node
         self.log = RateLimitedLog(self.get_logger())
         self.stats = Stats()
-        self.pipeline = Pipeline(self.cfg)
+        self.pipeline = LivePipeline(self.cfg)
         self.pipeline.warm_up()
         self._lock = threading.RLock()  # the pipeline and the map
         self._slot = LatestSlot()

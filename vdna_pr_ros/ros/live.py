@@ -1,8 +1,8 @@
 """What the node does with one decoded frame, without any ROS: window, descriptor, search, add.
 
-:class:`Pipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone, calibration,
+:class:`LivePipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone, calibration,
 method, map) and fails fast with a :class:`~vdna_pr_ros.errors.VdnaPrError` whose message says
-what to fix. :meth:`Pipeline.process` returns a :class:`Result` for every full window: the ranked
+what to fix. :meth:`LivePipeline.process` returns a :class:`Result` for every full window: the ranked
 candidates among the searchable map entries and, in online loop-closure mode, whether the window
 was added to the map.
 """
@@ -70,7 +70,7 @@ def build_live_method(cfg: Config, calibration: Calibration) -> Method:
     return method
 
 
-class Pipeline:
+class LivePipeline:
     """Backbone -> streaming window -> descriptor -> map search (-> online add)."""
 
     def __init__(self, cfg: Config) -> None:

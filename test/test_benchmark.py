@@ -1,0 +1,133 @@
+"""vdna-pr-bench on a tiny real subset of Gardens Point, and the benchmark YAML checks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conftest import require_shared
+import pytest
+import yaml
+
+from vdna_pr_ros.benchmark_spec import bench_from_dict, load_bench
+from vdna_pr_ros.cli.bench import main
+from vdna_pr_ros.errors import ConfigError
+
+
+def _config(tmp_path) -> dict:
+    gp = require_shared('data', 'gardens_point')
+    model = require_shared('models', 'mobilenet_v2_1.0_224.onnx')
+    return {
+        'cache_dir': str(tmp_path / 'cache'), 'out_dir': str(tmp_path / 'out'), 'top_k': 5,
+        'backbone': {'kind': 'onnx', 'weights': str(model), 'batch_size': 6},
+        'vdna': {'bins': 16, 'seq_len': 3},
+        'datasets': [{'name': 'GP tiny', 'map': str(gp / 'day_right'),
+                      'query': str(gp / 'day_left'), 'tolerance': 1, 'start': 40,
+                      'stop': 52}],
+        'methods': [
+            {'label': 'GAP single', 'method': 'gap', 'map_len': 1, 'query_len': 1},
+            {'label': 'SeqSLAM', 'method': 'seqslam'},
+            {'label': 'SeqVLAD_calib', 'method': 'seqvlad-calib'},
+            {'label': 'VDNA quantile', 'method': 'vdna-quantile'},
+            {'label': 'VDNA EMD', 'method': 'vdna-emd'},
+            {'label': 'EMD limited', 'method': 'vdna-emd', 'max_places': 5},
+            {'label': 'VDNA-PR_all', 'method': 'vdna-pr'},
+            {'label': 'SeqVLAD two layers', 'method': 'seqvlad-calib', 'selection': '-2:-1'},
+            {'label': 'Nonsense', 'method': 'no-such-method'},
+        ],
+        'sequence_study': {'methods': ['VDNA quantile', 'SeqSLAM'],
+                           'lengths': [[1, 3], [3, 1], 2]},
+        'layer_study': {'methods': ['vdna-quantile']},
+    }
+
+
+def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
+    path = tmp_path / 'bench.yaml'
+    path.write_text(yaml.safe_dump(_config(tmp_path)))
+    assert main([str(path)]) == 0
+    out = tmp_path / 'out'
+    table = (out / 'table.md').read_text()
+    assert '| Method | Descriptor size | L (map/query) | GP tiny R@1 | GP tiny R@5 |' in table
+    rows = {line.split(' | ')[0][2:]: line for line in table.splitlines()
+            if line.startswith('| ')}
+    assert '| 64 x 1280 | 3/3 |' in rows['SeqVLAD_calib']
+    assert '| 9344 x 4 | 3/3 |' in rows['VDNA quantile']
+    assert '| 9344 x 16 |' in rows['VDNA EMD'] and '| 1280 | 1/1 |' in rows['GAP single']
+    assert '| 3 x 32 x 64 |' in rows['SeqSLAM']
+    for label in ('EMD limited', 'VDNA-PR_all', 'SeqVLAD two layers', 'Nonsense'):
+        assert 'n/a [' in rows[label]
+    assert 'limited to 5 map places' in table and 'needs descriptor.checkpoint' in table
+    assert "selection '-2:-1' names 2 layers" in table and "unknown method 'no-such" in table
+    assert '## Sequence length' in table and '| Method | 1/3 | 3/1 | 2/2 |' in table
+    assert '| 11 | Conv_1 |' in table
+    assert 'GP tiny' in capsys.readouterr().out
+
+    doc = json.loads((out / 'results.json').read_text())
+    assert doc['kind'] == 'vdna_pr_ros.bench_results' and doc['schema_version'] == 1
+    info = doc['datasets']['GP tiny']
+    assert info['frames'] == 12 and info['first_frame'] == 'Image040.jpg'
+    assert info['local_layer'] == 'Conv_1' and info['bins'] == 16
+    cells = doc['table']['GP tiny']
+    assert cells['VDNA EMD']['status'] == 'ok' and cells['VDNA EMD']['map_entries'] == 10
+    assert 0.0 <= cells['VDNA EMD']['recall']['1'] <= cells['VDNA EMD']['recall']['5'] <= 1.0
+    assert cells['GAP single']['queries'] == 12
+    assert cells['Nonsense']['status'] == 'n/a'
+    assert len(doc['layer_study']['GP tiny']['vdna-quantile']) == 11
+    assert set(doc['sequence_study']['GP tiny']['SeqSLAM']) == {'1/3', '3/1', '2/2'}
+    assert (out / 'layers_r1.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
+    per_method = json.loads((out / 'results' / 'GP_tiny' / 'SeqVLAD_calib.json').read_text())
+    assert per_method['kind'] == 'vdna_pr_ros.eval_results'
+    caches = sorted(p.name for p in (tmp_path / 'cache' / 'GP_tiny').iterdir())
+    assert len(caches) == 3 and caches[0].startswith('calibration-')
+
+    # second run: every traverse comes from the cache, results are identical
+    assert main([str(path), '--no-studies', '--out', str(tmp_path / 'again')]) == 0
+    again = json.loads((tmp_path / 'again' / 'results.json').read_text())
+    assert again['table']['GP tiny']['VDNA quantile']['recall'] == \
+        cells['VDNA quantile']['recall']
+    assert again['datasets']['GP tiny']['map_features_s'] < info['map_features_s']
+
+
+def test_bench_cli_reports_config_errors(tmp_path, capsys):
+    path = tmp_path / 'bad.yaml'
+    path.write_text('datasets: []\nmethods: [{label: a, method: gap}]\n')
+    assert main([str(path)]) == 2
+    assert "'datasets' must be a non-empty list" in capsys.readouterr().err
+
+
+def _minimal(**extra) -> dict:
+    return {'datasets': [{'name': 'd', 'map': 'm', 'query': 'q'}],
+            'methods': [{'label': 'a', 'method': 'gap'}], **extra}
+
+
+def test_bench_spec_validation():
+    spec = bench_from_dict(_minimal(vdna={'seq_len': 7}), shared='/data')
+    assert spec.config.vdna.seq_len == 7 and spec.datasets[0].tolerance == 1
+    assert spec.sequence_lengths[0] == (1, 5)
+    spec = bench_from_dict({**_minimal(), 'datasets': [{'name': 'd', 'map': '{shared}/m',
+                                                        'query': 'q'}]}, shared='/data')
+    assert spec.datasets[0].map == '/data/m'
+    with pytest.raises(ConfigError, match=r"methods\[0\]: unknown key\(s\) \['colour'\]"):
+        bench_from_dict({**_minimal(), 'methods': [{'label': 'a', 'method': 'gap',
+                                                    'colour': 1}]})
+    with pytest.raises(ConfigError, match=r"datasets\[0\].tolerance: expected int, got 'x'"):
+        bench_from_dict({**_minimal(), 'datasets': [{'name': 'd', 'map': 'm', 'query': 'q',
+                                                     'tolerance': 'x'}]})
+    with pytest.raises(ConfigError, match=r"duplicate method label\(s\) \['a'\]"):
+        bench_from_dict({**_minimal(), 'methods': [{'label': 'a', 'method': 'gap'}] * 2})
+    with pytest.raises(ConfigError, match=r"sequence_study.methods \['b'\] are not labels"):
+        bench_from_dict(_minimal(sequence_study={'methods': ['b']}))
+    with pytest.raises(ConfigError, match=r"\[0, 5\] is not a length"):
+        bench_from_dict(_minimal(sequence_study={'lengths': [[0, 5]]}))
+    with pytest.raises(ConfigError, match="unknown config section"):
+        bench_from_dict(_minimal(vdnaa={}))
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_bench('/nonexistent/bench.yaml')
+
+
+def test_shared_bench_config_is_valid():
+    spec = load_bench(Path(__file__).resolve().parents[1] / 'config' / 'bench_shared.yaml',
+                      shared='/somewhere')
+    assert [d.name for d in spec.datasets] == ['Gardens Point', 'Nordland']
+    assert spec.datasets[1].start == 1904 and spec.datasets[0].tolerance == 2
+    assert spec.config.backbone.weights == '/somewhere/models/mobilenet_v2_1.0_224.onnx'

@@ -1,0 +1,46 @@
+"""``vdna-pr-calibrate``: measure per-neuron activation ranges on a traverse and save them."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
+                                    run, source_from_args)
+from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.pipeline import calibration_for, load_backbone
+
+
+def parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    p = argparse.ArgumentParser(prog='vdna-pr-calibrate', description=__doc__)
+    add_config_options(p)
+    add_source_options(p, 'images', 'calibration images')
+    p.add_argument('--out', required=True, help='calibration file to write (.pt)')
+    return p
+
+
+def command(args: argparse.Namespace) -> int:
+    """Calibrate and write ``--out``."""
+    cfg = config_from_args(args)
+    spec = source_from_args(args, 'images')
+    if spec is None:
+        raise ConfigError('--images-source is required: the bag or image folder to calibrate on')
+    cfg.vdna.calibration = ''
+    backbone = load_backbone(cfg)
+    calib = calibration_for(cfg, backbone, spec)
+    calib.save(args.out)
+    print(f'calibration {calib.calibration_id}: {calib.n_neurons} neurons in '
+          f'{len(calib.layer_names)} layers, {calib.bins} bins, {calib.n_images} images '
+          f'-> {args.out}')
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    args = parser().parse_args(argv)
+    return run(lambda: command(args))
+
+
+if __name__ == '__main__':
+    sys.exit(main())

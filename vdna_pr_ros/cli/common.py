@@ -1,0 +1,97 @@
+"""What every CLI shares: config options, overrides, logging and the ERROR: convention."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Callable
+
+from vdna_pr_ros.config import BackboneConfig, Config, load_config
+from vdna_pr_ros.errors import VdnaPrError
+from vdna_pr_ros.pipeline import SourceSpec
+
+
+def add_config_options(parser: argparse.ArgumentParser) -> None:
+    """Options mapping onto the config schema; given ones override the YAML file."""
+    group = parser.add_argument_group('configuration (override --config)')
+    group.add_argument('--config', help='YAML config file (sections of vdna_pr_ros.config)')
+    group.add_argument('--backbone', help='backbone as kind:weights, e.g. '
+                       'onnx:../shared/models/mobilenet_v2_1.0_224.onnx, '
+                       'dinov2:facebook/dinov2-base, dinov2:dinov2_vitb14_pretrain.pth, '
+                       'tiny-random')
+    group.add_argument('--arch', help='DINOv2 size: vits14, vitb14, vitl14, vitg14')
+    group.add_argument('--layers', help='comma-separated backbone layer names to read')
+    group.add_argument('--image-size', type=int, help='backbone input side in pixels')
+    group.add_argument('--batch-size', type=int, help='images per backbone forward')
+    group.add_argument('--threads', type=int, help='CPU threads for the backbone')
+    group.add_argument('--bins', type=int, help='histogram bins per neuron (paper: 500)')
+    group.add_argument('--seq-len', type=int, help='frames per window L (paper: 5)')
+    group.add_argument('--calibration', help='calibration file from vdna-pr-calibrate')
+    group.add_argument('--method', help='descriptor method (see vdna-pr-eval --list-methods)')
+    group.add_argument('--checkpoint', help='encoder checkpoint for vdna-pr methods')
+    group.add_argument('--selection', help='neuron selection: all, 12, 9:12, -1 or layer names')
+    group.add_argument('--quantiles', type=int, help='quantiles per neuron (vdna-quantile)')
+
+
+def config_from_args(args: argparse.Namespace) -> Config:
+    """Load ``--config`` and apply every option that was given."""
+    cfg = load_config(args.config)
+    if args.backbone:
+        spec = BackboneConfig.from_spec(args.backbone)
+        cfg.backbone.kind, cfg.backbone.weights = spec.kind, spec.weights
+    overrides = {
+        ('backbone', 'arch'): args.arch, ('backbone', 'image_size'): args.image_size,
+        ('backbone', 'batch_size'): args.batch_size, ('backbone', 'threads'): args.threads,
+        ('vdna', 'bins'): args.bins, ('vdna', 'seq_len'): args.seq_len,
+        ('vdna', 'calibration'): args.calibration, ('descriptor', 'method'): args.method,
+        ('descriptor', 'checkpoint'): args.checkpoint,
+        ('descriptor', 'selection'): args.selection,
+        ('descriptor', 'quantiles'): args.quantiles,
+    }
+    for (section, name), value in overrides.items():
+        if value is not None:
+            setattr(getattr(cfg, section), name, value)
+    if args.layers:
+        cfg.backbone.layers = [name.strip() for name in args.layers.split(',') if name.strip()]
+    return cfg
+
+
+def add_source_options(parser: argparse.ArgumentParser, prefix: str, what: str) -> None:
+    """``--<prefix>-source`` plus its topic and selection options."""
+    group = parser.add_argument_group(f'{what} source')
+    group.add_argument(f'--{prefix}-source', help=f'{what}: bag (.db3/.mcap/ROS 2 folder, '
+                       'ROS 1 .bag) or image folder')
+    group.add_argument(f'--{prefix}-topic', help='image topic (default: the only one)')
+    group.add_argument(f'--{prefix}-start', type=float, help='seconds from the first frame')
+    group.add_argument(f'--{prefix}-stop', type=float, help='seconds from the first frame')
+    group.add_argument(f'--{prefix}-every-n', type=int, default=1, help='keep every N-th frame')
+    group.add_argument(f'--{prefix}-every-seconds', type=float, default=0.0,
+                       help='keep a frame every D seconds')
+    group.add_argument(f'--{prefix}-every-metres', type=float, default=0.0,
+                       help='keep a frame every D metres (needs poses)')
+    group.add_argument(f'--{prefix}-poses', help='pose CSV or bag with Odometry/PoseStamped')
+    group.add_argument(f'--{prefix}-pose-topic', help='pose topic in the bag')
+
+
+def source_from_args(args: argparse.Namespace, prefix: str) -> SourceSpec | None:
+    """The :class:`SourceSpec` given by ``--<prefix>-*`` options, or None."""
+    get = lambda name: getattr(args, f'{prefix}_{name}')  # noqa: E731
+    if not get('source'):
+        return None
+    return SourceSpec(get('source'), get('topic'), get('start'), get('stop'), get('every_n'),
+                      get('every_seconds'), get('every_metres'), get('poses'), get('pose_topic'))
+
+
+def run(command: Callable[[], int], verbose: bool = False) -> int:
+    """Call ``command``; print ``ERROR: ...`` and return 1 for the package's own errors."""
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+                        format='%(levelname)s %(name)s: %(message)s')
+    try:
+        return command()
+    except VdnaPrError as err:
+        print(f'ERROR: {err}', file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print('interrupted', file=sys.stderr)
+        return 130

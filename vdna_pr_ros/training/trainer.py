@@ -1,0 +1,288 @@
+"""Triplet training of E (through W) from cached per-frame histograms.
+
+Each step reads a batch of triplets' window histograms from the caches, restricted to a random
+subset of ``neurons_per_step`` neurons: E is shared by all neurons, so its gradient from a random
+subset is an unbiased, much cheaper estimate of the full one, and W uses only the subset's
+columns. Mining follows :mod:`vdna_pr_ros.training.mining`. After every epoch the model is
+validated (Recall@1/5 of held-out windows) and saved; the best epoch by
+``select_by`` is kept as ``best.pt``, the latest as ``last.pt`` (used by ``resume``). A
+non-finite loss stops training early with the reason; the best checkpoint so far stays valid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+import logging
+import math
+from pathlib import Path
+import time
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from vdna_pr_ros.config import EncoderConfig, TrainConfig
+from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
+from vdna_pr_ros.encoder.model import code_descriptor, NeuronEncoder, TrainingHead
+from vdna_pr_ros.errors import ConfigError, TrainingError
+from vdna_pr_ros.evaluation.ground_truth import gt_from_frame_tolerance, gt_from_positions
+from vdna_pr_ros.evaluation.recall import recall_at_n
+from vdna_pr_ros.training.labels import TripletLabels
+from vdna_pr_ros.training.mining import MiningCache
+from vdna_pr_ros.training.windows import WindowSet
+from vdna_pr_ros.vdna.calibration import Calibration
+from vdna_pr_ros.vdna.histogram import normalise
+
+LOG = logging.getLogger(__name__)
+RECALL_NS = (1, 5)
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    best_path: Path
+    last_path: Path
+    best_recall: float
+    epochs_done: int
+    stop_reason: str
+    history: list[dict] = field(default_factory=list)
+
+    @property
+    def failed(self) -> bool:
+        """Whether training stopped on an error (non-finite loss) rather than by plan."""
+        return self.stop_reason.startswith('non-finite')
+
+
+def _check_cfg(cfg: TrainConfig) -> None:
+    if cfg.loss_on not in ('head', 'codes'):
+        raise ConfigError(f'train.loss_on {cfg.loss_on!r}: expected head or codes')
+    if cfg.select_by not in ('head', 'codes'):
+        raise ConfigError(f'train.select_by {cfg.select_by!r}: expected head or codes')
+    for name in ('epochs', 'batch_triplets'):
+        if getattr(cfg, name) < 1:
+            raise ConfigError(f'train.{name} must be >= 1, got {getattr(cfg, name)!r}')
+    if not (cfg.lr > 0 and math.isfinite(cfg.lr)):
+        raise ConfigError(f'train.lr must be a positive number, got {cfg.lr!r}')
+
+
+class Trainer:
+    """Owns E, W, the optimiser, the mining cache and the checkpoints of one run."""
+
+    def __init__(self, train: WindowSet, labels: TripletLabels, val: WindowSet | None,
+                 calibration: Calibration, enc_cfg: EncoderConfig, cfg: TrainConfig,
+                 training_data: dict | None = None, progress: bool = True) -> None:
+        _check_cfg(cfg)
+        if train.n_neurons != calibration.n_neurons or train.bins != calibration.bins:
+            raise ConfigError(f'caches hold {train.n_neurons} neurons x {train.bins} bins, the '
+                              f'calibration {calibration.n_neurons} x {calibration.bins}')
+        self.train_set, self.labels, self.val_set = train, labels, val
+        self.calibration, self.enc_cfg, self.cfg = calibration, enc_cfg, cfg
+        self.training_data = dict(training_data or {})
+        self.progress = progress
+        torch.manual_seed(cfg.seed)
+        self.encoder = NeuronEncoder(calibration.bins, enc_cfg)
+        self.head = TrainingHead(calibration.n_neurons, enc_cfg.code_dim, enc_cfg.head_dim)
+        params = list(self.encoder.parameters()) + list(self.head.parameters())
+        self.optim = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+        self.out_dir = Path(cfg.out_dir)
+        self.history: list[dict] = []
+        self.best = -1.0
+        self.epoch = 0
+        self.kept = None  # hardest triplets carried between epochs (for resume)
+
+    # -- descriptors -------------------------------------------------------------------
+    def _describe(self, codes: torch.Tensor, neurons: torch.Tensor | None, kind: str):
+        if kind == 'head':
+            return self.head(codes, neurons)
+        return code_descriptor(codes)
+
+    def _neurons(self, count: int, gen: torch.Generator) -> torch.Tensor | None:
+        n = self.train_set.n_neurons
+        if count <= 0 or count >= n:
+            return None
+        return torch.randperm(n, generator=gen)[:count].sort().values
+
+    @torch.no_grad()
+    def describe_ids(self, windows: WindowSet, ids: np.ndarray, neurons: torch.Tensor | None,
+                     kind: str) -> torch.Tensor:
+        """Descriptors of windows ``ids`` under the current model (bulk read when dense)."""
+        out = None
+        wanted = np.zeros(len(windows), dtype=bool)
+        wanted[ids] = True
+        row = np.full(len(windows), -1, dtype=np.int64)
+        row[ids] = np.arange(len(ids))
+        for t in np.unique(windows.traverse[ids]):
+            for part, counts in windows.traverse_counts(int(t), neurons):
+                keep = wanted[part]
+                if not keep.any():
+                    continue
+                codes = self.encoder.encode(normalise(counts[torch.from_numpy(keep)]))
+                desc = self._describe(codes, neurons, kind)
+                if out is None:
+                    out = torch.empty((len(ids), desc.shape[1]))
+                out[torch.from_numpy(row[part[keep]])] = desc
+        return out
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Recall@1/5 of the validation set, map = traverse 0, queries = the others."""
+        if self.val_set is None:
+            return {}
+        windows = self.val_set
+        result = {}
+        for kind in ('codes', 'head'):
+            desc = self.describe_ids(windows, np.arange(len(windows)), None, kind).numpy()
+            recalls = []
+            map_ids = np.flatnonzero(windows.traverse == 0)
+            for t in range(1, len(windows.feats)):
+                q_ids = np.flatnonzero(windows.traverse == t)
+                gt = self._val_gt(windows, q_ids, map_ids)
+                dist = torch.cdist(torch.from_numpy(desc[q_ids]), torch.from_numpy(desc[map_ids]))
+                ranked = torch.topk(dist, min(max(RECALL_NS), map_ids.size), largest=False)
+                recalls.append(recall_at_n(ranked.indices.numpy(), gt, RECALL_NS))
+            for n in RECALL_NS:
+                result[f'{kind}_r{n}'] = float(np.mean([r.recall_with_positive[n]
+                                                        for r in recalls]))
+        return result
+
+    def _val_gt(self, windows: WindowSet, q_ids: np.ndarray, map_ids: np.ndarray):
+        if windows.metric:
+            return gt_from_positions(windows.place[q_ids], windows.place[map_ids],
+                                     self.cfg.pos_metres)
+        return gt_from_frame_tolerance(windows.place[q_ids].astype(np.int64),
+                                       windows.place[map_ids].astype(np.int64),
+                                       self.cfg.pos_frames)
+
+    # -- training ----------------------------------------------------------------------
+    def _step(self, cache: MiningCache, index: np.ndarray, gen: torch.Generator) -> np.ndarray:
+        trip = cache.triplets.take(index)
+        ids = np.concatenate([trip.query[:, None], trip.positive[:, None], trip.negatives], 1)
+        neurons = self._neurons(self.cfg.neurons_per_step, gen)
+        hist = normalise(self.train_set.counts(ids.ravel(), neurons))
+        codes = self.encoder(hist)
+        desc = self._describe(codes, neurons, self.cfg.loss_on).view(*ids.shape, -1)
+        d_pos = torch.linalg.vector_norm(desc[:, 0] - desc[:, 1], dim=-1)
+        d_neg = torch.linalg.vector_norm(desc[:, :1] - desc[:, 2:], dim=-1)
+        per_triplet = torch.relu(d_pos[:, None] - d_neg + self.cfg.margin).mean(dim=1)
+        loss = per_triplet.mean()
+        if not torch.isfinite(loss):
+            return np.full(len(index), np.nan)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        return per_triplet.detach().numpy().astype(np.float64)
+
+    def _mining_describe(self, gen: torch.Generator):
+        neurons = self._neurons(self.cfg.mining_neurons, gen)
+        return lambda ids: self.describe_ids(self.train_set, ids, neurons, self.cfg.loss_on)
+
+    def _epoch(self, epoch: int, started: float) -> tuple[float, str]:
+        """One epoch; returns (mean loss, stop reason or '')."""
+        cfg = self.cfg
+        rng = np.random.default_rng([cfg.seed, epoch])
+        gen = torch.Generator().manual_seed(cfg.seed * 100003 + epoch)
+        cache = MiningCache(self.labels, cfg, rng)
+        if self.kept is not None:
+            cache.triplets = self.kept
+        total = cfg.triplets_per_epoch or self.labels.queries.size
+        done, losses, reason = 0, [], ''
+        bar = tqdm(total=total, desc=f'epoch {epoch}', unit='triplet', leave=False,
+                   disable=not self.progress)
+        self.encoder.train()
+        while done < total and not reason:
+            cache.refresh(self._mining_describe(gen))
+            for index in cache.batches(cfg.batch_triplets):
+                index = index[:total - done]
+                per = self._step(cache, index, gen)
+                if not np.isfinite(per).all():
+                    reason = f'non-finite loss at epoch {epoch}, triplet {done}'
+                    break
+                cache.record(index, per)
+                losses.append(per)
+                done += len(index)
+                bar.update(len(index))
+                bar.set_postfix(loss=f'{np.mean(losses[-50:]):.4f}')
+                if cfg.max_minutes and time.monotonic() - started > cfg.max_minutes * 60:
+                    reason = f'time budget of {cfg.max_minutes:g} min reached in epoch {epoch}'
+                if done >= total or reason:
+                    break
+        bar.close()
+        self.kept = MiningCache._hardest(cache.triplets, cfg.keep_hardest)
+        self.encoder.eval()
+        mean = float(np.concatenate(losses).mean()) if losses else float('nan')
+        return mean, reason
+
+    def run(self, resume: bool = False) -> TrainResult:
+        """Train for ``cfg.epochs`` epochs (continuing ``last.pt`` when ``resume``)."""
+        last, best = self.out_dir / 'last.pt', self.out_dir / 'best.pt'
+        if resume and last.exists():
+            self._restore(last)
+            LOG.info('resumed %s at epoch %d', last, self.epoch)
+        started = time.monotonic()
+        if not self.history:
+            entry = {'epoch': 0, 'loss': None, **self.validate(), 'seconds': 0.0}
+            self.history.append(entry)
+            self.best = entry.get(f'{self.cfg.select_by}_r1', -1.0)
+            LOG.info('epoch 0 (untrained): %s', _fmt(entry))
+            self._save(best)
+        reason = ''
+        while self.epoch < self.cfg.epochs and not reason:
+            epoch = self.epoch + 1
+            loss, reason = self._epoch(epoch, started)
+            if reason.startswith('non-finite'):
+                LOG.error('stopping: %s; %s keeps the best epoch so far', reason, best)
+                break
+            self.epoch = epoch
+            entry = {'epoch': epoch, 'loss': loss, **self.validate(),
+                     'seconds': round(time.monotonic() - started, 1)}
+            self.history.append(entry)
+            LOG.info('epoch %d: %s', epoch, _fmt(entry))
+            score = entry.get(f'{self.cfg.select_by}_r1', -1.0)
+            if score > self.best or self.val_set is None:
+                self.best = score
+                self._save(best)
+            self._save(last, with_state=True)
+        reason = reason or f'completed {self.epoch} epochs'
+        return TrainResult(best, last, self.best, self.epoch, reason, list(self.history))
+
+    # -- checkpoints -------------------------------------------------------------------
+    def checkpoint(self, with_state: bool = False) -> EncoderCheckpoint:
+        """The current model as a self-contained checkpoint."""
+        state = {}
+        if with_state:
+            state = {'optimizer': self.optim.state_dict(), 'epoch': self.epoch,
+                     'best': self.best}
+            if self.kept is not None:
+                state['kept'] = {f.name: torch.from_numpy(np.ascontiguousarray(
+                    getattr(self.kept, f.name))) for f in dataclasses.fields(self.kept)}
+        info = {'epoch': self.epoch, 'best_recall': self.best, 'history': self.history,
+                'select_by': self.cfg.select_by}
+        return EncoderCheckpoint(self.encoder, self.head, self.calibration,
+                                 self.train_set.seq_len, self.enc_cfg, self.training_data,
+                                 dataclasses.asdict(self.cfg), info, state)
+
+    def _save(self, path: Path, with_state: bool = False) -> None:
+        self.checkpoint(with_state).save(path)
+
+    def _restore(self, path: Path) -> None:
+        from vdna_pr_ros.training.mining import Triplets
+        ckpt = EncoderCheckpoint.load(path)
+        ckpt.check_compatible(self.calibration.meta(), 'training caches')
+        if not ckpt.state:
+            raise TrainingError(f'{path} holds no training state; it cannot be resumed')
+        self.encoder.load_state_dict(ckpt.encoder.state_dict())
+        self.head.load_state_dict(ckpt.head.state_dict())
+        self.optim.load_state_dict(ckpt.state['optimizer'])
+        self.epoch = int(ckpt.state['epoch'])
+        self.best = float(ckpt.state['best'])
+        self.history = list(ckpt.info.get('history', []))
+        kept = ckpt.state.get('kept')
+        if kept:
+            self.kept = Triplets(**{k: v.numpy() for k, v in kept.items()})
+
+
+def _fmt(entry: dict) -> str:
+    return ', '.join(f'{k}={v:.4f}' if isinstance(v, float) else f'{k}={v}'
+                     for k, v in entry.items())
