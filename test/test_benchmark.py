@@ -48,8 +48,8 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     out = tmp_path / 'out'
     table = (out / 'table.md').read_text()
     assert '| Method | Descriptor size | L (map/query) | GP tiny R@1 | GP tiny R@5 |' in table
-    rows = {line.split(' | ')[0][2:]: line for line in table.splitlines()
-            if line.startswith('| ')}
+    rows = {line.split(' | ')[0][2:]: line for line in
+            table.split('## Sequence')[0].splitlines() if line.startswith('| ')}
     assert '| 64 x 1280 | 3/3 |' in rows['SeqVLAD_calib']
     assert '| 9344 x 4 | 3/3 |' in rows['VDNA quantile']
     assert '| 9344 x 16 |' in rows['VDNA EMD'] and '| 1280 | 1/1 |' in rows['GAP single']

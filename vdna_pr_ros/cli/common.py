@@ -87,6 +87,7 @@ def run(command: Callable[[], int], verbose: bool = False) -> int:
     """Call ``command``; print ``ERROR: ...`` and return 1 for the package's own errors."""
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
                         format='%(levelname)s %(name)s: %(message)s')
+    logging.getLogger('faiss.loader').setLevel(logging.WARNING)
     try:
         return command()
     except VdnaPrError as err:

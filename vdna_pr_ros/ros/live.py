@@ -16,11 +16,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vdna_pr_ros.backbones import build_backbone
+from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.features import FrameEncoder
 from vdna_pr_ros.methods import build_method, Method
+from vdna_pr_ros.pipeline import calibration_for, load_backbone
 from vdna_pr_ros.ros.live_map import LiveMap
 from vdna_pr_ros.streaming import StageTimer, StreamingDescriber
 from vdna_pr_ros.vdna.calibration import Calibration
@@ -44,20 +45,17 @@ class Result:
     timings: dict = field(default_factory=dict)
 
 
-def load_calibration(cfg: Config, map_calibration: Calibration | None) -> Calibration:
+def load_calibration(cfg: Config, backbone: Backbone,
+                     map_calibration: Calibration | None) -> Calibration:
     """The calibration named by ``vdna.calibration``, else the one the map carries."""
     if cfg.vdna.calibration:
-        calib = Calibration.load(cfg.vdna.calibration)
-    elif map_calibration is not None:
-        calib = map_calibration
-    else:
+        return calibration_for(cfg, backbone, None)
+    if map_calibration is None:
         raise ConfigError(
             'no calibration: set vdna.calibration to a calibration file from '
             'vdna-pr-calibrate / vdna-pr-map (or use a map that stores its calibration)')
-    if calib.bins != cfg.vdna.bins:
-        LOG.info('calibration has %d bins; vdna.bins=%d re-bins it', calib.bins, cfg.vdna.bins)
-        calib = calib.with_bins(cfg.vdna.bins)
-    return calib
+    map_calibration.check_backbone(backbone)
+    return map_calibration
 
 
 def build_live_method(cfg: Config, calibration: Calibration) -> Method:
@@ -82,8 +80,9 @@ class LivePipeline:
                 'node.map_path is empty and node.online is false: give a map from vdna-pr-map, '
                 'or set node.online:=true to build one while driving')
         stored = LiveMap.read(node.map_path) if node.map_path else None
-        self.calibration = load_calibration(cfg, stored.calibration if stored else None)
-        self.backbone = build_backbone(cfg.backbone)
+        self.backbone = load_backbone(cfg)
+        self.calibration = load_calibration(cfg, self.backbone,
+                                            stored.calibration if stored else None)
         self.method = build_live_method(cfg, self.calibration)
         self.encoder = FrameEncoder(self.backbone, self.calibration, self.method.local_layer)
         expected = self.method.describe()

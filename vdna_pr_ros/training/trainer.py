@@ -203,7 +203,7 @@ class Trainer:
                 losses.append(per)
                 done += len(index)
                 bar.update(len(index))
-                bar.set_postfix(loss=f'{np.mean(losses[-50:]):.4f}')
+                bar.set_postfix(loss=f'{np.concatenate(losses[-50:]).mean():.4f}')
                 if cfg.max_minutes and time.monotonic() - started > cfg.max_minutes * 60:
                     reason = f'time budget of {cfg.max_minutes:g} min reached in epoch {epoch}'
                 if done >= total or reason:

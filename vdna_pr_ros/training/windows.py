@@ -77,7 +77,7 @@ class WindowSet:
         for i in range(0, ids.size, chunk):
             part = ids[i:i + chunk]
             first, last = int(self.start[part[0]]), int(self.start[part[-1]]) + self.seq_len
-            frames = np.asarray(counts[first:last])
+            frames = np.array(counts[first:last])  # a writable copy for torch
             if nsel is not None:
                 frames = frames[:, nsel]
             csum = torch.zeros((frames.shape[0] + 1,) + frames.shape[1:], dtype=torch.int32)

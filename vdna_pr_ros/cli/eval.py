@@ -1,0 +1,88 @@
+"""``vdna-pr-eval``: Recall@N of a method, map traverse vs query traverse (or a saved map)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
+                                    run, source_from_args)
+from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.evaluate import evaluate_method, GroundTruthSpec, write_plots
+from vdna_pr_ros.evaluation import format_table, write_results_json
+from vdna_pr_ros.features import FrameEncoder
+from vdna_pr_ros.methods import build_method, METHODS
+from vdna_pr_ros.pipeline import calibration_for, load_backbone, traverse_features
+
+
+def parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    p = argparse.ArgumentParser(prog='vdna-pr-eval', description=__doc__)
+    add_config_options(p)
+    add_source_options(p, 'map', 'map (reference traverse)')
+    add_source_options(p, 'query', 'queries')
+    gt = p.add_argument_group('ground truth (one of)')
+    gt.add_argument('--tolerance-frames', type=int,
+                    help='map frame j is a positive of query frame i when |i - j| <= this')
+    gt.add_argument('--radius-m', type=float, help='positives within this many metres (poses)')
+    gt.add_argument('--gt-npy', help='VPR-Bench ground_truth_new.npy')
+    gt.add_argument('--gt-csv', help='CSV with query_index,map_index columns')
+    p.add_argument('--map-seq-len', type=int, help='frames per map window (default --seq-len)')
+    p.add_argument('--query-seq-len', type=int,
+                   help='frames per query window (default --seq-len)')
+    p.add_argument('--json', help='write results (documented schema) to this JSON file')
+    p.add_argument('--plots', help='folder for recall@N, PR and match-strip PNGs')
+    p.add_argument('--cache-dir', help='reuse/write per-frame feature caches here')
+    p.add_argument('--dataset', default='', help='dataset name shown in tables')
+    p.add_argument('--list-methods', action='store_true', help='print method names and exit')
+    return p
+
+
+def command(args: argparse.Namespace) -> int:
+    """Extract features for both traverses once, rank, score, report."""
+    if args.list_methods:
+        from vdna_pr_ros.methods import _load_optional_methods
+        _load_optional_methods()
+        print('\n'.join(sorted(METHODS)))
+        return 0
+    cfg = config_from_args(args)
+    map_spec, query_spec = source_from_args(args, 'map'), source_from_args(args, 'query')
+    if map_spec is None or query_spec is None:
+        raise ConfigError('--map-source and --query-source are both required')
+    gt_spec = GroundTruthSpec(args.tolerance_frames, args.radius_m, args.gt_npy, args.gt_csv)
+    backbone = load_backbone(cfg)
+    calib = calibration_for(cfg, backbone, map_spec)
+    method = build_method(cfg.descriptor, calib.meta())
+    encoder = FrameEncoder(backbone, calib, local_layer=method.local_layer)
+    map_feats = traverse_features(map_spec, encoder, cfg.backbone.batch_size, args.cache_dir)
+    query_feats = traverse_features(query_spec, encoder, cfg.backbone.batch_size,
+                                    args.cache_dir)
+    map_len = args.map_seq_len or cfg.vdna.seq_len
+    query_len = args.query_seq_len or cfg.vdna.seq_len
+    results, gt = evaluate_method(method, map_feats, query_feats, gt_spec, map_len, query_len,
+                                  dataset=args.dataset or map_spec.path,
+                                  descriptor={'backbone': backbone.describe(),
+                                              'calibration': calib.source})
+    print(format_table(results))
+    rec = results['recall']['all_queries']
+    print(f'Recall@1 {100 * rec["1"]:.1f}  Recall@5 {100 * rec["5"]:.1f}  (all '
+          f'{results["counts"]["queries"]} queries; map {results["counts"]["map_entries"]} '
+          f'windows; PR AUC {results["pr"]["auc"]:.3f})')
+    if args.json:
+        write_results_json(args.json, results)
+        print(f'wrote {args.json}')
+    if args.plots:
+        for path in write_plots(results, gt, map_feats, query_feats, args.plots):
+            print(f'wrote {path}')
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    args = parser().parse_args(argv)
+    return run(lambda: command(args))
+
+
+if __name__ == '__main__':
+    sys.exit(main())
