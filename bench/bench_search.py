@@ -28,11 +28,10 @@ import time
 # single-query search into 5-10 ms. Set before faiss (and its OpenMP runtime) loads.
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
-import numpy as np  # noqa: E402
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import faiss  # noqa: E402
+import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402
@@ -64,7 +63,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument('--ef-search', type=int, default=128)
     p.add_argument('--storage', choices=('auto', 'float32', 'float16'), default='auto')
     p.add_argument('--max-f32-gib', type=float, default=4.0,
-                   help="with --storage auto, use float16 above this many GiB (default 4)")
+                   help='with --storage auto, use float16 above this many GiB (default 4)')
     p.add_argument('--threads', type=int, default=2, help='faiss/BLAS threads (default 2)')
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--out', type=Path, default=None,

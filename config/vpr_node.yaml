@@ -12,51 +12,55 @@
       image_transport: 'raw'
       # sensor_data (best effort) or reliable. One of: sensor_data, reliable. [ro]
       qos: 'sensor_data'
-      # Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true). [ro]
+      # Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
+      # [ro]
       map_path: ''
       # frame_id of candidate poses (PoseArray header).
       map_frame: 'map'
       # Candidates published per query. Range [1, 1000].
       top_k: 5
-      # A candidate is accepted when its descriptor distance is at most this. Range [0, 1e+09].
+      # A candidate is accepted when its descriptor distance is at most this. Range [0,
+      # 1e+09].
       accept_distance: 1.0
-      # Seconds: frames closer than this to the last one used are skipped (0 = use all). Range [0,
-      # 3600].
+      # Seconds: frames closer than this to the last one used are skipped (0 = use all).
+      # Range [0, 3600].
       min_stamp_gap: 0.0
-      # Seconds: a larger stamp gap between frames restarts the window (0 = never). Range [0, 3600].
+      # Seconds: a larger stamp gap between frames restarts the window (0 = never). Range
+      # [0, 3600].
       max_frame_gap: 2.0
       # Online loop closure: add the node's own windows to the map while driving.
       online: false
       # Online: add every N-th window. Range [1, 1e+06].
       add_every: 1
-      # Online: add a window once the robot moved this far (metres, needs odom_topic; 0 = off).
-      # Range [0, 1e+06].
+      # Online: add a window once the robot moved this far (metres, needs odom_topic; 0 =
+      # off). Range [0, 1e+06].
       add_every_metres: 0.0
       # nav_msgs/Odometry topic giving poses for entries added online (empty = none). [ro]
       odom_topic: ''
-      # Online: entries added less than this many seconds before the query are not searched. Range
-      # [0, 1e+09].
+      # Online: entries added less than this many seconds before the query are not searched.
+      # Range [0, 1e+09].
       exclude_recent_s: 30.0
       # Online: the newest N entries added online are not searched. Range [0, 1e+09].
       exclude_recent_entries: 0
-      # Map file written at shutdown and by ~/save_map (empty: no save at shutdown, and ~/save_map
-      # writes map_path).
+      # Map file written at shutdown and by ~/save_map (empty: no save at shutdown, and
+      # ~/save_map writes map_path).
       save_map_on_shutdown: ''
       # Publish ~/match_image (query and best match side by side).
       publish_match_image: false
       # Seconds between /diagnostics messages. Range [0.01, 3600].
       diagnostics_period: 1.0
-      # Largest accepted image (width x height); bigger messages are rejected as 'huge'. Range [1,
-      # 1e+09].
+      # Largest accepted image (width x height); bigger messages are rejected as 'huge'.
+      # Range [1, 1e+09].
       max_image_pixels: 50000000
     backbone:
-      # onnx (any ONNX graph), dinov2 (HF dir / hub id or official .pth), tiny-random. One of:
-      # dinov2, onnx, tiny-random. [ro]
+      # onnx (any ONNX graph), dinov2 (HF dir / hub id or official .pth), tiny-random. One
+      # of: dinov2, onnx, tiny-random. [ro]
       kind: 'onnx'
-      # .onnx file, HF-format directory or hub id, or a facebookresearch .pth checkpoint. [ro]
+      # .onnx file, HF-format directory or hub id, or a facebookresearch .pth checkpoint.
+      # [ro]
       weights: ''
-      # DINOv2 size: vits14, vitb14, vitl14, vitg14 (ignored by other kinds). One of: vits14,
-      # vitb14, vitl14, vitg14. [ro]
+      # DINOv2 size: vits14, vitb14, vitl14, vitg14 (ignored by other kinds). One of:
+      # vits14, vitb14, vitl14, vitg14. [ro]
       arch: 'vitb14'
       # Layer names to read; empty means the backbone's default list. [ro]
       layers: []
@@ -71,8 +75,8 @@
       bins: 500
       # Frames per window (paper: L = 5). Range [1, 10000]. [ro]
       seq_len: 5
-      # Calibration range expansion around the measured [min, max] (VDNA convention: 1.2). Range [1,
-      # 100]. [ro]
+      # Calibration range expansion around the measured [min, max] (VDNA convention: 1.2).
+      # Range [1, 100]. [ro]
       range_scale: 1.2
       # Calibration artefact path (empty: calibrate on the fly where a tool allows it). [ro]
       calibration: ''

@@ -232,3 +232,28 @@ def test_seqvlad_calib_on_real_backbone_features():
     method.fit(feats)  # 8 frames x 16 positions = 128 features for 64 centres
     dist, idx = method.rank(feats, feats, 3, 3, 2)
     assert np.all(idx[:, 0] == np.arange(6)) and np.allclose(dist[:, 0], 0, atol=1e-3)
+
+
+def test_seqvlad_training_reduces_triplet_loss(tmp_path):
+    from vdna_pr_ros.baselines.seqvlad_train import mine, train_seqvlad
+    from vdna_pr_ros.config import TrainConfig
+    rng = np.random.default_rng(9)
+    route = rng.random((40, 6, 8)).astype(np.float32)
+    map_local = (route + 0.3 * rng.random(route.shape)).astype(np.float16)
+    query_local = (route + 0.3 * rng.random(route.shape)).astype(np.float16)
+    cfg = TrainConfig(epochs=3, cache_queries=30, cache_negatives=36, keep_hardest=30,
+                      batch_triplets=4, negatives_per_triplet=2, pos_frames=1, neg_frames=4,
+                      lr=1e-2, margin=0.1)
+    model, history = train_seqvlad(map_local, query_local, 3, cfg, clusters=8, progress=False)
+    losses = [e['loss'] for e in history['epochs']]
+    assert losses and all(np.isfinite(losses)) and history['alpha'] > 0
+    rows = mine(model, map_local, query_local, 3, cfg, np.random.default_rng(0))
+    assert rows.shape[1] == 2 + 2 and np.all(np.abs(rows[:, 0] - rows[:, 1]) <= 1)
+    assert np.all(np.abs(rows[:, :1] - rows[:, 2:]) > 4)
+    if len(losses) > 1:
+        assert losses[-1] <= losses[0]
+    path = tmp_path / 'trained.pt'
+    save_seqvlad_checkpoint(path, model, {'backbone_id': META['backbone_id'], 'layer': 'b',
+                                          'history': history})
+    method = SeqVladFrozen(DescriptorConfig(method='seqvlad-frozen', checkpoint=str(path)), META)
+    assert method.window_descriptors(_feats(map_local), 3).shape == (38, 8 * 6)

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from conftest import require_shared
 import pytest
 import yaml
 
+from conftest import require_shared
+from vdna_pr_ros.benchmark import run_benchmark
+from vdna_pr_ros.benchmark_report import write_outputs
 from vdna_pr_ros.benchmark_spec import bench_from_dict, load_bench
 from vdna_pr_ros.cli.bench import main
 from vdna_pr_ros.errors import ConfigError
@@ -56,7 +58,7 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert '| 3 x 32 x 64 |' in rows['SeqSLAM']
     for label in ('EMD limited', 'VDNA-PR_all', 'SeqVLAD two layers', 'Nonsense'):
         assert 'n/a [' in rows[label]
-    assert 'limited to 5 map places' in table and 'needs descriptor.checkpoint' in table
+    assert 'limited to 5 map places' in table and 'descriptor.checkpoint' in table
     assert "selection '-2:-1' names 2 layers" in table and "unknown method 'no-such" in table
     assert '## Sequence length' in table and '| Method | 1/3 | 3/1 | 2/2 |' in table
     assert '| 11 | Conv_1 |' in table
@@ -117,11 +119,11 @@ def test_bench_spec_validation():
         bench_from_dict({**_minimal(), 'methods': [{'label': 'a', 'method': 'gap'}] * 2})
     with pytest.raises(ConfigError, match=r"sequence_study.methods \['b'\] are not labels"):
         bench_from_dict(_minimal(sequence_study={'methods': ['b']}))
-    with pytest.raises(ConfigError, match=r"\[0, 5\] is not a length"):
+    with pytest.raises(ConfigError, match=r'\[0, 5\] is not a length'):
         bench_from_dict(_minimal(sequence_study={'lengths': [[0, 5]]}))
-    with pytest.raises(ConfigError, match="unknown config section"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['vdnaa'\]; valid keys: \['cach"):
         bench_from_dict(_minimal(vdnaa={}))
-    with pytest.raises(ConfigError, match="does not exist"):
+    with pytest.raises(ConfigError, match='does not exist'):
         load_bench('/nonexistent/bench.yaml')
 
 
@@ -131,3 +133,17 @@ def test_shared_bench_config_is_valid():
     assert [d.name for d in spec.datasets] == ['Gardens Point', 'Nordland']
     assert spec.datasets[1].start == 1904 and spec.datasets[0].tolerance == 2
     assert spec.config.backbone.weights == '/somewhere/models/mobilenet_v2_1.0_224.onnx'
+
+
+def test_dataset_that_cannot_be_read_gives_na_rows(tmp_path):
+    spec = bench_from_dict({
+        'backbone': {'kind': 'tiny-random'}, 'out_dir': str(tmp_path / 'out'),
+        'cache_dir': str(tmp_path / 'cache'),
+        'datasets': [{'name': 'gone', 'map': str(tmp_path / 'nope'), 'query': 'q'}],
+        'methods': [{'label': 'GAP', 'method': 'gap'}]})
+    results = run_benchmark(spec)
+    cell = results['table']['gone']['GAP']
+    assert cell.status == 'n/a' and 'does not exist' in cell.reason
+    paths = write_outputs(spec, results)
+    table = paths['table'].read_text()
+    assert '- **gone**: not run:' in table and '| GAP | - | 5/5 | n/a [1] | n/a [1] |' in table

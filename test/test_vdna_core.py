@@ -128,3 +128,17 @@ def test_quantiles_of_a_point_mass():
     codes = quantile_codes(hist, 4)
     # bin 7 covers [0.4, 0.6] of [-1, 1]; quantile levels fall at 1/8, 3/8, 5/8, 7/8 of it
     assert codes[0].tolist() == pytest.approx([0.425, 0.475, 0.525, 0.575])
+
+
+def test_compiled_and_torch_binning_agree(calib, tiny):
+    layers = tiny.forward(_images(3, seed=5))
+    fast = Binner(calib, compiled=True).bin_batch(layers)
+    slow = Binner(calib, compiled=False).bin_batch(layers)
+    assert fast.dtype == slow.dtype and torch.equal(fast, slow)
+
+
+def test_torch_binning_rejects_nan(calib, tiny):
+    layers = tiny.forward(_images(1))
+    layers[0][0, 0, 0] = float('inf')
+    with pytest.raises(ActivationError, match="layer 'conv1'"):
+        Binner(calib, compiled=False).bin_batch(layers)

@@ -124,7 +124,7 @@ def dataset_calibration(ds: DatasetSpec, backbone: Backbone, bins: int, range_sc
 def traverse_features(path: str, ds: DatasetSpec, backbone: Backbone, calib: Calibration,
                       local_layer: str | None, cache: Path,
                       batch_size: int) -> TraverseFeatures:
-    """Cached features of frames ``start:stop`` of one traverse (one backbone pass)."""
+    """Load or extract the features of frames ``start:stop`` of one traverse (cached)."""
     folder = cache / f'{_source_key(path, ds.start, ds.stop)}-{calib.calibration_id}-' \
                      f'{_slug(local_layer or "nolocal")}'
     if (folder / 'meta.json').is_file():
@@ -139,7 +139,7 @@ def traverse_features(path: str, ds: DatasetSpec, backbone: Backbone, calib: Cal
 
 def method_config(spec: MethodSpec, selection: str | None = None,
                   checkpoint: str | None = None) -> DescriptorConfig:
-    """The descriptor config of a table row (optionally with another selection)."""
+    """Return the descriptor config of a table row (optionally another selection)."""
     return DescriptorConfig(method=spec.method, selection=spec.selection if selection is None
                             else selection, quantiles=spec.quantiles,
                             checkpoint=spec.checkpoint if checkpoint is None else checkpoint)
@@ -194,6 +194,7 @@ class MethodPool:
     """Built and map-fitted methods of one dataset, shared by the table and the studies."""
 
     def __init__(self, calibration_meta: dict) -> None:
+        """Start empty; methods are built on first use."""
         self.meta = calibration_meta
         self._methods: dict[tuple, Method | VdnaPrError] = {}
 
@@ -351,7 +352,15 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
     results = {'backbone_id': backbone.backbone_id, 'datasets': {}, 'table': {},
                'sequence_study': {}, 'layer_study': {}}
     for ds in chosen:
-        run = prepare_dataset(spec, ds, backbone)
+        try:
+            run = prepare_dataset(spec, ds, backbone)
+        except VdnaPrError as err:
+            LOG.error('%s cannot be prepared: %s', ds.name, err)
+            results['datasets'][ds.name] = {'map': ds.map, 'query': ds.query, 'error': str(err)}
+            results['table'][ds.name] = {m.label: Cell('n/a', f'dataset {ds.name!r} could not '
+                                                              f'be prepared: {err}')
+                                         for m in spec.methods}
+            continue
         pool, fitted = MethodPool(run.calibration.meta()), set()
         results['datasets'][ds.name] = _dataset_info(run)
         results['table'][ds.name] = table_rows(spec, run, pool, fitted,
@@ -377,8 +386,11 @@ def _dataset_info(run: DatasetRun) -> dict:
 
 def with_overrides(spec: BenchSpec, checkpoints: dict[str, str],
                    calibration: str = '') -> BenchSpec:
-    """Give each method name's rows (and the layer study) a checkpoint; optionally one
-    calibration file for every dataset (a trained encoder needs its own calibration)."""
+    """Give each method name's rows (and the layer study) a checkpoint file.
+
+    ``calibration`` (optional) replaces every dataset's calibration: a trained encoder only
+    accepts features binned with the calibration it was trained with.
+    """
     methods = [replace(m, checkpoint=checkpoints.get(m.method, m.checkpoint))
                for m in spec.methods]
     layer = {**spec.layer_checkpoints,

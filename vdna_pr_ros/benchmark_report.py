@@ -112,6 +112,9 @@ def dataset_lines(results: dict) -> list[str]:
     """One line per dataset: sources, frames, tolerance, calibration."""
     lines = []
     for name, info in results['datasets'].items():
+        if 'error' in info:
+            lines.append(f'- **{name}**: not run: {info["error"]}')
+            continue
         lines.append(
             f'- **{name}**: map `{info["map"]}`, queries `{info["query"]}`, '
             f'{info["frames"]} frames each ({info["first_frame"]} .. {info["last_frame"]}), '
@@ -122,7 +125,7 @@ def dataset_lines(results: dict) -> list[str]:
 
 
 def markdown(spec: BenchSpec, results: dict, command: str = '') -> str:
-    """The whole ``table.md``."""
+    """Return the whole text of ``table.md``."""
     cfg = spec.config
     lines = ['# VDNA-PR benchmark', '',
              f'Backbone `{results["backbone_id"]}`, window length '
@@ -151,7 +154,7 @@ def _cells_to_dict(value):
 
 
 def results_json(spec: BenchSpec, results: dict, command: str = '') -> dict:
-    """The JSON document written as ``results.json``."""
+    """Return the JSON document written as ``results.json``."""
     spec_dict = asdict(spec)
     spec_dict['config'] = config_to_dict(spec.config)
     return {'kind': BENCH_KIND, 'schema_version': BENCH_VERSION,

@@ -39,6 +39,8 @@ from vdna_pr_ros.errors import ConfigError
 DEFAULT_LENGTHS = ((1, 5), (5, 1), (5, 5), (15, 15), (25, 25))
 #: Field annotations (strings under postponed evaluation) checked by type when parsing.
 _SCALARS = {'int': int, 'str': str, 'float': (int, float)}
+TOP_KEYS = {'shared', 'cache_dir', 'out_dir', 'top_k', 'datasets', 'methods', 'sequence_study',
+            'layer_study'}
 
 
 @dataclass
@@ -46,7 +48,7 @@ class DatasetSpec:
     """One map traverse and one query traverse of the same route, aligned frame by frame."""
 
     name: str
-    map: str
+    map: str  # noqa: A003 (the YAML key)
     query: str
     #: Positives: map windows whose last frame is within this many frames of the query's.
     tolerance: int = 1
@@ -61,7 +63,7 @@ class DatasetSpec:
 class TrainSpec:
     """Where a trainable baseline learns (the training domain, never an evaluation set)."""
 
-    map: str
+    map: str  # noqa: A003 (the YAML key)
     query: str
     start: int = 0
     stop: int = 0
@@ -181,11 +183,15 @@ def bench_from_dict(data: dict, shared: str | None = None, source: str = '') -> 
     """Validate a parsed benchmark YAML (see the module docstring)."""
     if not isinstance(data, dict):
         raise ConfigError(f'benchmark config {source!r}: expected a mapping, got {data!r}')
+    sections = {f.name for f in fields(Config)}
+    unknown = sorted(set(data) - sections - TOP_KEYS)
+    if unknown:
+        raise ConfigError(f'benchmark config {source!r}: unknown key(s) {unknown}; valid keys: '
+                          f'{sorted(TOP_KEYS)} and the config sections {sorted(sections)}')
     data = dict(data)
     shared = shared or os.environ.get('VDNA_PR_SHARED') or data.get('shared') or '../shared'
     data.pop('shared', None)
     data = _expand(data, str(shared))
-    sections = {f.name for f in fields(Config)}
     config = config_from_dict({k: data.pop(k) for k in list(data) if k in sections})
     for key in ('datasets', 'methods'):
         if not isinstance(data.get(key), list) or not data[key]:

@@ -104,6 +104,7 @@ class SeqSlam(Method):
     def __init__(self, cfg: DescriptorConfig, calibration_meta: dict,
                  velocities: tuple[float, ...] = VELOCITIES,
                  window: int = CONTRAST_WINDOW) -> None:
+        """Keep the velocity range and contrast-enhancement window."""
         super().__init__(cfg, calibration_meta)
         self.velocities = tuple(float(v) for v in velocities)
         self.window = int(window)

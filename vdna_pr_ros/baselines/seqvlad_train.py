@@ -128,12 +128,12 @@ def train_seqvlad(map_local: np.ndarray, query_local: np.ndarray, seq_len: int,
             loss = triplet_loss(model, map_local, query_local,
                                 rows[order[i:i + cfg.batch_triplets]], seq_len, cfg.margin)
             if not torch.isfinite(loss):
-                raise TrainingError(f'seqvlad-frozen: loss became {float(loss)!r} in epoch '
+                raise TrainingError(f'seqvlad-frozen: loss became {loss.item()!r} in epoch '
                                     f'{epoch + 1}; lower train.lr (now {cfg.lr!r})')
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(loss.item())
         history['epochs'].append({'mined': int(rows.shape[0]),
                                   'loss': float(np.mean(losses))})
         LOG.info('seqvlad epoch %d: %d hard triplets, mean loss %.4f', epoch + 1,
@@ -166,6 +166,6 @@ def train_from_sources(backbone: Backbone, train, selection: str, config: Config
     meta = {'backbone_id': backbone.backbone_id, 'layer': layer, 'seq_len': seq_len,
             'train_map': str(train.map), 'train_query': str(train.query),
             'frames': [train.start, train.stop], 'history': history,
-            'train_config': {k: v for k, v in vars(config.train).items()}}
+            'train_config': dict(vars(config.train))}
     save_seqvlad_checkpoint(out_path, model, meta)
     return Path(out_path)

@@ -134,6 +134,7 @@ class _VladBase(Method):
 
     def __init__(self, cfg: DescriptorConfig, calibration_meta: dict,
                  clusters: int = CLUSTERS) -> None:
+        """Resolve the layer and its feature size from the selection."""
         super().__init__(cfg, calibration_meta)
         names = list(calibration_meta['layer_names'])
         self.local_layer = resolve_vlad_layer(cfg.selection, names)
@@ -161,6 +162,7 @@ class SeqVladCalib(_VladBase):
 
     def __init__(self, cfg: DescriptorConfig, calibration_meta: dict,
                  clusters: int = CLUSTERS) -> None:
+        """Start without centres; :meth:`fit` computes them on the map."""
         super().__init__(cfg, calibration_meta, clusters)
         self.centres: torch.Tensor | None = None
 
@@ -200,6 +202,7 @@ class NetVlad(nn.Module):
     """NetVLAD layer: softmax assignment to K trainable centres, intra-norm, then L2."""
 
     def __init__(self, clusters: int, dim: int) -> None:
+        """Create K x dim centres and the linear assignment (zeros until initialised)."""
         super().__init__()
         self.centres = nn.Parameter(torch.zeros(clusters, dim))
         self.assign = nn.Linear(dim, clusters)
@@ -245,6 +248,7 @@ class SeqVladFrozen(_VladBase):
     name = 'seqvlad-frozen'
 
     def __init__(self, cfg: DescriptorConfig, calibration_meta: dict) -> None:
+        """Load ``cfg.checkpoint`` and check it against the backbone and layer."""
         if not cfg.checkpoint:
             raise ConfigError(
                 'seqvlad-frozen needs a trained checkpoint (descriptor.checkpoint); train one '

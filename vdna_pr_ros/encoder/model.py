@@ -63,6 +63,20 @@ def resolve_convs(bins: int, cfg: EncoderConfig) -> list[tuple[int, int, int]]:
     return list(zip(cfg.channels, kernels, strides))
 
 
+def _scatter_index(weight_shape, stride: int, pad: int, ch: int, length: int):
+    """Where each weight of a conv lands in its unrolled (ch*L_in, out*L_out) matrix."""
+    out_ch, _, kernel = weight_shape
+    out_len = (length + 2 * pad - kernel) // stride + 1
+    co, ci, k, lo = torch.meshgrid(torch.arange(out_ch), torch.arange(ch), torch.arange(kernel),
+                                   torch.arange(out_len), indexing='ij')
+    li = lo * stride + k - pad
+    ok = (li >= 0) & (li < length)  # taps on the zero padding contribute nothing
+    co, ci, k, lo, li = co[ok], ci[ok], k[ok], lo[ok], li[ok]
+    n_out = out_ch * out_len
+    flat = (ci * length + li) * n_out + co * out_len + lo
+    return flat, (co * ch + ci) * kernel + k, ch * length, n_out, out_len
+
+
 class NeuronEncoder(nn.Module):
     """E: (..., bins) normalised histograms -> (..., h) L2-normalised codes."""
 
@@ -77,20 +91,19 @@ class NeuronEncoder(nn.Module):
         self.bins = int(bins)
         self.code_dim = int(cfg.code_dim)
         layers = resolve_convs(self.bins, cfg)
-        # the first layer patchifies: the input is right-padded to whole patches
         out_ch, kernel, stride = layers[0]
         if kernel != stride:
             raise ConfigError(f'encoder: the first conv layer must patchify (kernel == stride), '
                               f'got kernel {kernel} and stride {stride}')
         self.patch = kernel
-        self.positions = math.ceil(self.bins / kernel)
-        convs = [nn.Conv1d(2, out_ch, kernel, stride)]
-        self._shapes = []  # (channels, length) entering conv layers 2..6
-        in_ch, length = out_ch, self.positions
-        for out_ch, kernel, stride in layers[1:]:
+        self.padded = math.ceil(self.bins / kernel) * kernel  # right-padded to whole patches
+        convs, self._shapes = [], []
+        in_ch, length = 2, self.padded
+        for i, (out_ch, kernel, stride) in enumerate(layers):
             self._shapes.append((in_ch, length))
-            convs.append(nn.Conv1d(in_ch, out_ch, kernel, stride, kernel // 2))
-            length = (length + 2 * (kernel // 2) - kernel) // stride + 1
+            pad = 0 if i == 0 else kernel // 2
+            convs.append(nn.Conv1d(in_ch, out_ch, kernel, stride, pad))
+            length = (length + 2 * pad - kernel) // stride + 1
             if length < 1:
                 raise ConfigError(f'encoder: the conv layers shrink {bins} bins to nothing; '
                                   'use smaller strides or kernels')
@@ -99,46 +112,48 @@ class NeuronEncoder(nn.Module):
         h1, h2 = cfg.hidden
         self.linears = nn.ModuleList([nn.Linear(in_ch * length, h1), nn.Linear(h1, h2),
                                       nn.Linear(h2, self.code_dim)])
+        self._init_weights()
+        # cdf_padded = hist @ cumulative: the CDF (continued at its final value over the
+        # padding) is linear in the histogram, so the first layer folds it into its weights
+        idx = torch.arange(self.padded)
+        self.register_buffer('_cumulative', (torch.arange(self.bins)[:, None] <= idx[None, :])
+                             .float(), persistent=False)
+        self._index = [_scatter_index(c.weight.shape, c.stride[0], c.padding[0], *shape)
+                       for c, shape in zip(self.convs, self._shapes)]
 
-    def inputs(self, hist: torch.Tensor) -> torch.Tensor:
-        """(rows * positions, 2 * patch) patches of the two input views (sqrt and CDF)."""
-        hist = hist.clamp_min(0)
-        cdf = torch.cumsum(hist, dim=-1)
-        pad = self.positions * self.patch - self.bins
-        if pad:
-            # the CDF stays at its final value past the range, the density at 0
-            hist = nn.functional.pad(hist, (0, pad))
-            cdf = torch.cat([cdf, cdf[:, -1:].expand(-1, pad)], dim=1)
-        x = torch.stack([hist.sqrt(), cdf], dim=1)  # (rows, 2, positions * patch)
-        x = x.view(-1, 2, self.positions, self.patch).transpose(1, 2)
-        return x.reshape(-1, 2 * self.patch)
+    def _init_weights(self) -> None:
+        # He init keeps the activations' scale through nine ReLU layers; PyTorch's default
+        # shrinks them so much that every histogram gets the same code (collapse)
+        for module in list(self.convs) + list(self.linears):
+            nn.init.kaiming_normal_(module.weight, nonlinearity='relu')
+            nn.init.zeros_(module.bias)
 
     def unrolled(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Conv layers 2..6 as dense (in, out) matrices + biases on flattened activations.
+        """The six conv layers as dense (in, out) matrices + biases on flat activations.
 
-        Small 1-D convolutions run ~5x slower than one matrix product on a CPU; at these
-        lengths (<= 20) the unrolled matrix is small (160 x 160 with the defaults), so E costs
-        a handful of GEMMs per chunk. Building the matrices is differentiable, so training
-        updates the ordinary conv weights. Activations are laid out channel-major (c * L + l)
-        except the first layer's output, which is position-major (l * C + c).
+        Small 1-D convolutions run several times slower than one matrix product on a CPU; at
+        these lengths (<= 20 positions) each unrolled matrix is small, so E is nine GEMMs.
+        The matrices are scattered from the conv weights (differentiable), so training
+        updates ordinary conv weights. Activations are channel-major (c * L + l). The first
+        matrix takes ``[sqrt(p), p]`` (2 * bins): its CDF rows are folded through the
+        cumulative-sum matrix.
         """
         mats = []
-        for i, (conv, (ch, length)) in enumerate(zip(self.convs[1:], self._shapes)):
-            eye = torch.eye(ch * length, dtype=conv.weight.dtype)
-            basis = eye.view(-1, length, ch).transpose(1, 2) if i == 0 \
-                else eye.view(-1, ch, length)
-            dense = nn.functional.conv1d(basis, conv.weight, None, conv.stride, conv.padding)
-            out_len = dense.shape[-1]
-            mats.append((dense.reshape(ch * length, -1),
-                         conv.bias.repeat_interleave(out_len)))
+        for conv, (flat, w_idx, n_in, n_out, out_len) in zip(self.convs, self._index):
+            dense = torch.zeros(n_in * n_out, dtype=conv.weight.dtype)
+            dense = dense.index_add(0, flat, conv.weight.reshape(-1)[w_idx]).view(n_in, n_out)
+            mats.append((dense, conv.bias.repeat_interleave(out_len)))
+        first, bias = mats[0]
+        sqrt_rows = first[:self.bins]  # padded positions hold sqrt(0) = 0
+        cdf_rows = self._cumulative @ first[self.padded:]
+        mats[0] = (torch.cat([sqrt_rows, cdf_rows]), bias)
         return mats
 
     def _run(self, flat: torch.Tensor, mats: list) -> torch.Tensor:
-        first = self.convs[0]
-        weight = first.weight.reshape(first.out_channels, -1).t()
-        x = torch.addmm(first.bias, self.inputs(flat), weight).relu_()
-        x = x.view(flat.shape[0], -1)
-        for dense, bias in mats:
+        (first, bias), rest = mats[0], mats[1:]
+        x = torch.addmm(bias, flat.sqrt(), first[:self.bins])
+        x = x.addmm_(flat, first[self.bins:]).relu_()
+        for dense, bias in rest:
             x = torch.addmm(bias, x, dense).relu_()
         for i, lin in enumerate(self.linears):
             x = nn.functional.linear(x, lin.weight, lin.bias)
@@ -146,31 +161,32 @@ class NeuronEncoder(nn.Module):
                 x = x.relu_()
         return nn.functional.normalize(x, dim=-1)
 
-    def _check(self, hist: torch.Tensor) -> None:
+    def _flat(self, hist: torch.Tensor) -> torch.Tensor:
         if hist.shape[-1] != self.bins:
             raise ConfigError(f'encoder expects {self.bins}-bin histograms, got '
                               f'{hist.shape[-1]} bins')
+        return hist.reshape(-1, self.bins).float().clamp_min(0)
 
     def forward(self, hist: torch.Tensor) -> torch.Tensor:
         """Encode (..., bins) histograms (each summing to 1) into unit (..., h) codes."""
-        self._check(hist)
-        flat = hist.reshape(-1, self.bins).float()
+        flat = self._flat(hist)
         return self._run(flat, self.unrolled()).reshape(*hist.shape[:-1], self.code_dim)
 
     @torch.no_grad()
     def encode(self, hist: torch.Tensor, chunk: int = ENCODE_CHUNK) -> torch.Tensor:
         """Inference over any number of histograms, chunked to bound memory."""
-        self._check(hist)
-        flat = hist.reshape(-1, self.bins).float()
+        flat = self._flat(hist)
         mats = self.unrolled()
         out = [self._run(flat[i:i + chunk], mats) for i in range(0, flat.shape[0], chunk)]
         return torch.cat(out).reshape(*hist.shape[:-1], self.code_dim)
 
     def reference_forward(self, hist: torch.Tensor) -> torch.Tensor:
         """The same function computed with ordinary Conv1d calls (for tests)."""
-        flat = hist.reshape(-1, self.bins).float()
-        x = self.inputs(flat).view(flat.shape[0], self.positions, 2, self.patch)
-        x = x.permute(0, 2, 1, 3).reshape(flat.shape[0], 2, -1)
+        flat = self._flat(hist)
+        pad = self.padded - self.bins
+        cdf = torch.cumsum(flat, dim=-1)
+        cdf = torch.cat([cdf, cdf[:, -1:].expand(-1, pad)], dim=1)
+        x = torch.stack([nn.functional.pad(flat, (0, pad)).sqrt(), cdf], dim=1)
         for conv in self.convs:
             x = conv(x).relu()
         x = x.flatten(1)

@@ -1,1 +1,10 @@
-"""maps subpackage."""
+"""Map databases (descriptors + per-entry metadata) and their exact / approximate search."""
+
+from vdna_pr_ros.maps.map_db import (
+    EntryMeta, MAP_FORMAT_VERSION, MAP_KIND, MapDatabase, MapEntry, plain_config)
+from vdna_pr_ros.maps.search import as_descriptor_matrix, fit_pca, KINDS, SearchIndex, STORAGES
+
+__all__ = [
+    'EntryMeta', 'KINDS', 'MAP_FORMAT_VERSION', 'MAP_KIND', 'MapDatabase', 'MapEntry',
+    'STORAGES', 'SearchIndex', 'as_descriptor_matrix', 'fit_pca', 'plain_config',
+]

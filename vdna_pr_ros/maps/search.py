@@ -8,11 +8,13 @@ Index kinds (``SearchIndex(kind=...)``):
 ``approx``
     Once ``train_size`` entries exist, a PCA projection to ``reduce_dim`` dimensions (fitted
     deterministically: an evenly spaced sample of ``pca_sample`` entries, randomized range
-    finder with a fixed seed, fixed component signs) feeds an HNSW graph over the reduced vectors. It returns a shortlist of
-    ``rerank`` candidates that ``faiss.IndexRefine`` re-ranks with exact L2 against the stored
-    full vectors (float32, or float16 with ``storage='float16'`` to halve memory). Until
+    finder with a fixed seed, fixed component signs) feeds an HNSW graph over the reduced
+    vectors. It returns a shortlist of ``rerank`` candidates that ``faiss.IndexRefine``
+    re-ranks with exact L2 against the stored full vectors (float32, or float16 with
+    ``storage='float16'`` to halve memory). Until
     ``train_size`` entries exist the index is exact and flat. Entries added after training are
-    projected with the PCA fitted at training time (the PCA is not refitted).
+    projected with the PCA fitted at training time; with ``retrain_growth=g`` the PCA and
+    graph are rebuilt whenever the index has grown g-fold since (a pause of about a build).
 ``auto``
     ``flat`` below ``auto_threshold`` entries, then switches to ``approx`` (a one-off training
     pass over every entry stored so far).
@@ -21,6 +23,14 @@ Entries are numbered 0, 1, ... in insertion order. Distances returned by :meth:`
 are true Euclidean distances (the square root of faiss' squared L2), ``inf`` where the index is
 ``-1`` (fewer than ``k`` admissible entries). ``max_entry`` is applied inside faiss with an
 ``IDSelectorRange``, so the restriction costs no Python work per entry.
+
+The approximate index answers from the exact store instead when ``max_entry`` hides so much
+of the map that a filtered graph walk would cost more than an exact scan of the admissible
+entries.
+
+Single-query latency on a busy CPU: faiss' OpenMP threads spin while idle; run processes that
+search one query at a time with ``OMP_WAIT_POLICY=PASSIVE`` (set before faiss loads) or with
+``faiss.omp_set_num_threads(1)``, otherwise a 0.5 ms search can take 5-10 ms.
 
 Graph construction under several OpenMP threads may link nodes in a slightly different order
 from run to run; exact re-ranking hides this unless the true neighbour leaves the shortlist.
@@ -143,7 +153,8 @@ class SearchIndex:
     def __init__(self, dim: int, kind: str = 'auto', auto_threshold: int = 20000,
                  rerank: int = 100, *, reduce_dim: int = 128, train_size: int = 2048,
                  pca_sample: int = 2048, hnsw_m: int = 32, ef_construction: int = 80,
-                 ef_search: int = 128, storage: str = 'float32') -> None:
+                 ef_search: int = 128, storage: str = 'float32',
+                 retrain_growth: float | None = None) -> None:
         """Create an empty index for ``dim``-dimensional descriptors."""
         if kind not in KINDS:
             raise ConfigError(f'search index kind {kind!r} is unknown; expected one of {KINDS}')
@@ -166,8 +177,14 @@ class SearchIndex:
                 self._dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
         else:
             self._exact = faiss.IndexFlatL2(self._dim)
+        if retrain_growth is not None and not (isinstance(retrain_growth, (int, float))
+                                               and retrain_growth > 1):
+            raise ConfigError(f'retrain_growth must be None or > 1, got {retrain_growth!r}')
+        self.retrain_growth = retrain_growth
         self._approx: faiss.IndexRefine | None = None
         self._keep: tuple = ()  # Python owners of the faiss objects inside _approx
+        self._reduced_dim = 0
+        self._trained_at = 0
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -203,6 +220,8 @@ class SearchIndex:
             return
         if self._approx is not None:
             _faiss_call('add descriptors to the approximate index', lambda: self._approx.add(x))
+            if self.retrain_growth and self.ntotal >= self.retrain_growth * self._trained_at:
+                self._retrain()
         elif self._switch_at is not None and self.ntotal + x.shape[0] >= self._switch_at:
             self._train_with(x)
         else:
@@ -249,26 +268,13 @@ class SearchIndex:
 
     def _train_with(self, new: np.ndarray, sample: np.ndarray | None = None) -> None:
         """Fit the PCA, then index the stored + ``new`` entries with HNSW + exact re-ranking."""
-        n_old, total = self.ntotal, self.ntotal + new.shape[0]
-        if sample is None:
-            sample = self._pca_sample(new)
-        if sample.shape[0] < 2:
-            raise DatasetError(
-                f'cannot train the approximate index on {sample.shape[0]} descriptor(s); '
-                f'it needs at least 2')
-        mean, comps = fit_pca(sample, min(self.reduce_dim, sample.shape[0] - 1))
-        LOG.info('training approximate index on %d entries: PCA %d -> %d dims from %d samples',
-                 total, self._dim, comps.shape[0], sample.shape[0])
-        transform = _linear_transform(mean, comps)
-        hnsw = faiss.IndexHNSWFlat(comps.shape[0], self.hnsw_m, faiss.METRIC_L2)
-        hnsw.hnsw.efConstruction = self.ef_construction
-        base = faiss.IndexPreTransform(transform, hnsw)
+        base, parts = self._untrained_base(self._pca_sample(new) if sample is None else sample)
         exact = self._exact
         if self.storage == 'float16':
             exact = faiss.IndexScalarQuantizer(
                 self._dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
         step = self._chunk_rows()
-        for start in range(0, n_old, step):
+        for start in range(0, self.ntotal, step):
             chunk = self.vectors(start, start + step)
             _faiss_call('build the approximate index', lambda: base.add(chunk))
             if exact is not self._exact:
@@ -277,10 +283,39 @@ class SearchIndex:
             chunk = new[start:start + step]
             _faiss_call('build the approximate index', lambda: base.add(chunk))
             _faiss_call('store full vectors', lambda: exact.add(chunk))
+        self._install(base, parts, exact)
+
+    def _retrain(self) -> None:
+        """Refit the PCA on the entries stored now and rebuild the graph over all of them."""
+        LOG.info('retraining the approximate index at %d entries', self.ntotal)
+        base, parts = self._untrained_base(self._pca_sample(np.zeros((0, self._dim), np.float32)))
+        step = self._chunk_rows()
+        for start in range(0, self.ntotal, step):
+            chunk = self.vectors(start, start + step)
+            _faiss_call('rebuild the approximate index', lambda: base.add(chunk))
+        self._install(base, parts, self._exact)
+
+    def _install(self, base: faiss.Index, parts: tuple, exact: faiss.Index) -> None:
         self._approx = _faiss_call('build the re-ranking index',
                                    lambda: faiss.IndexRefine(base, exact))
-        self._keep = (transform, hnsw, base, exact)
+        self._keep = (*parts, base, exact)
         self._exact = exact
+        self._reduced_dim = parts[1].d
+        self._trained_at = self.ntotal
+
+    def _untrained_base(self, sample: np.ndarray) -> tuple[faiss.Index, tuple]:
+        """Fit the PCA on ``sample``; return an empty PCA + HNSW index and its parts."""
+        if sample.shape[0] < 2:
+            raise DatasetError(
+                f'cannot train the approximate index on {sample.shape[0]} descriptor(s); '
+                f'it needs at least 2')
+        mean, comps = fit_pca(sample, min(self.reduce_dim, sample.shape[0] - 1))
+        LOG.info('training the approximate index: PCA %d -> %d dims from %d samples',
+                 self._dim, comps.shape[0], sample.shape[0])
+        transform = _linear_transform(mean, comps)
+        hnsw = faiss.IndexHNSWFlat(comps.shape[0], self.hnsw_m, faiss.METRIC_L2)
+        hnsw.hnsw.efConstruction = self.ef_construction
+        return faiss.IndexPreTransform(transform, hnsw), (transform, hnsw)
 
     # -- searching --------------------------------------------------------------------------
     def search(self, queries: Any, k: int, max_entry: int | None = None,
@@ -306,22 +341,32 @@ class SearchIndex:
             return (np.full((q.shape[0], k), np.inf, np.float32),
                     np.full((q.shape[0], k), -1, np.int64))
         sel = faiss.IDSelectorRange(0, limit) if limit < self.ntotal else None
-        if self._approx is None or exact:
-            params = faiss.SearchParameters(sel=sel) if sel is not None else None
-            index = self._exact
-        else:
-            params = self._approx_params(k, sel)
-            index = self._approx
+        use_approx = self._approx is not None and not exact
+        params = self._approx_params(k, limit, sel) if use_approx else None
+        index = self._approx if params is not None else self._exact
+        if params is None and sel is not None:
+            params = faiss.SearchParameters(sel=sel)
         dist2, idx = _faiss_call('search the index', lambda: index.search(q, k, params=params))
         dist = np.sqrt(np.maximum(dist2, 0.0)).astype(np.float32)
         dist[idx < 0] = np.inf
         return dist, idx.astype(np.int64, copy=False)
 
-    def _approx_params(self, k: int, sel: faiss.IDSelector | None) -> faiss.SearchParameters:
+    def _approx_params(self, k: int, limit: int, sel: faiss.IDSelector | None,
+                       ) -> faiss.SearchParameters | None:
+        """Return search parameters for the approximate index, or None where exact is cheaper.
+
+        A selector hides entries from the graph walk's results, not from the walk, so the
+        walk's breadth ``efSearch`` grows with the hidden fraction; when that walk would cost
+        more than scanning the admissible prefix exactly, the exact scan is used instead.
+        """
         shortlist = max(self.rerank, k)
+        ef = -(-max(self.ef_search, shortlist) * self.ntotal // limit)
+        walk_cost = ef * self.hnsw_m * self._reduced_dim
+        if limit <= 4 * shortlist or limit * self._dim <= walk_cost:
+            return None
         # Passed as keywords so that faiss' wrappers keep the sub-objects alive.
         extra = {'sel': sel} if sel is not None else {}
-        hnsw_params = faiss.SearchParametersHNSW(efSearch=max(self.ef_search, shortlist), **extra)
+        hnsw_params = faiss.SearchParametersHNSW(efSearch=ef, **extra)
         pre = faiss.SearchParametersPreTransform(index_params=hnsw_params)
         # IndexRefine truncates k * k_factor to an integer: the 0.5 keeps exactly `shortlist`.
         return faiss.IndexRefineSearchParameters(

@@ -58,6 +58,16 @@ def load_calibration(cfg: Config, backbone: Backbone,
     return map_calibration
 
 
+def map_calibration(stored: LiveMap | None) -> Calibration | None:
+    """The calibration file a map's descriptor config names, when it names one that exists."""
+    if stored is None:
+        return None
+    path = stored.descriptor_config.get('calibration_path')
+    if isinstance(path, str) and path and Path(path).is_file():
+        return Calibration.load(path)
+    return None
+
+
 def build_live_method(cfg: Config, calibration: Calibration) -> Method:
     """The descriptor method, refusing pure matchers (they cannot search a map live)."""
     method = build_method(cfg.descriptor, calibration.meta())
@@ -81,16 +91,16 @@ class LivePipeline:
                 'or set node.online:=true to build one while driving')
         stored = LiveMap.read(node.map_path) if node.map_path else None
         self.backbone = load_backbone(cfg)
-        self.calibration = load_calibration(cfg, self.backbone,
-                                            stored.calibration if stored else None)
+        self.calibration = load_calibration(cfg, self.backbone, map_calibration(stored))
         self.method = build_live_method(cfg, self.calibration)
         self.encoder = FrameEncoder(self.backbone, self.calibration, self.method.local_layer)
         expected = self.method.describe()
         if stored is not None:
-            stored.check(expected)
+            stored.check(expected, cfg.vdna.seq_len, node.online)
             self.map = stored
         else:
-            self.map = LiveMap.empty(expected, self.calibration)
+            self.map = LiveMap(None, {**expected, 'seq_len': cfg.vdna.seq_len})
+        self.map.topic = node.image_topic
         self.describer = StreamingDescriber(self.encoder, self.method, cfg.vdna.seq_len,
                                             int(node.max_frame_gap * 1e9))
         self.adding = node.online
@@ -105,8 +115,11 @@ class LivePipeline:
         self.describer.window.max_gap_ns = int(cfg.node.max_frame_gap * 1e9)
 
     def warm_up(self, size: tuple[int, int] = (480, 640)) -> None:
-        """Run the backbone once so that the first real frame meets a warm model."""
-        self.backbone.forward([np.zeros(size + (3,), np.uint8)])
+        """Run one dummy window through every stage so that the first real frame is fast."""
+        describer = StreamingDescriber(self.encoder, self.method, self.cfg.vdna.seq_len)
+        blank = np.zeros(size + (3,), np.uint8)
+        for i in range(self.cfg.vdna.seq_len):
+            describer.push(blank, i)
 
     def reset_window(self) -> None:
         """Empty the sliding window (the next L frames start a new sequence)."""
@@ -151,9 +164,8 @@ class LivePipeline:
         return True
 
     def thumbnail(self, entry: int) -> np.ndarray | None:
-        """RGB image of a map entry for ~/match_image, when one is stored."""
-        thumb = self.thumbs.get(entry)
-        return thumb if thumb is not None else self.map.thumbnail(entry)
+        """RGB image of an entry added online for ~/match_image (prebuilt maps store none)."""
+        return self.thumbs.get(entry)
 
     def save_map(self, path: str | Path) -> int:
         """Write the map (prebuilt plus online entries) atomically; return its size."""

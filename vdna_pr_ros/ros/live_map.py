@@ -1,9 +1,9 @@
 """The node's searchable map: a prebuilt map from ``vdna-pr-map`` plus entries added online.
 
 Entries are numbered in insertion order, prebuilt ones first, so "entries older than a gap"
-is a prefix of the index and the search restricts itself with ``max_entry`` inside FAISS.
-Persistence goes through :class:`vdna_pr_ros.maps.map_db.MapDatabase`, so a map saved by the
-node loads in the offline tools and the other way round.
+is a prefix of the entry numbers and the search restricts itself with ``max_entry`` inside
+FAISS. Storage is a :class:`~vdna_pr_ros.maps.map_db.MapDatabase`, so a map saved by the node
+loads in the offline tools and the other way round.
 """
 
 from __future__ import annotations
@@ -14,135 +14,109 @@ import uuid
 
 import numpy as np
 
-from vdna_pr_ros.artefacts import require_match
-from vdna_pr_ros.maps.search import SearchIndex
-from vdna_pr_ros.vdna.calibration import Calibration
+from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.maps.map_db import EntryMeta, MapDatabase
 
 LOG = logging.getLogger(__name__)
-#: Keys of a descriptor config that must agree between the map and the node.
-COMPAT_HINT = ('rebuild the map with vdna-pr-map using the node\'s backbone, calibration and '
-               'descriptor parameters, or set those parameters to the map\'s')
-
-
-def _grow(array: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    return np.concatenate([array, rows.astype(array.dtype, copy=False)])
+#: ``source`` recorded for entries the node adds.
+ONLINE_SOURCE = 'vpr_node (online)'
 
 
 class LiveMap:
-    """Descriptors, per-entry stamps / poses / origin, and an incremental search index."""
+    """A MapDatabase (created by the first online entry if none was loaded) plus bookkeeping."""
 
-    def __init__(self, descriptor_config: dict, calibration: Calibration | None,
-                 db: object | None = None) -> None:
-        """Create an empty map, or wrap a loaded MapDatabase ``db``."""
-        self.descriptor_config = dict(descriptor_config)
-        self.calibration = calibration
+    def __init__(self, db: MapDatabase | None, descriptor_config: dict, path: str = '') -> None:
+        """Wrap a loaded map, or start an empty one (``db`` None)."""
         self.db = db
-        self.index: SearchIndex | None = None
-        self.stamps = np.zeros(0, np.int64)
-        self.window_stamps: list[list[int]] = []
-        self.poses = np.zeros((0, 7), np.float64)
-        self.n_prebuilt = 0
-        self._online_cummax = np.zeros(0, np.int64)
+        self.path = path
+        self.descriptor_config = dict(descriptor_config)
+        self.n_prebuilt = len(db) if db is not None else 0
+        self.map_id = db.map_id if db is not None else str(uuid.uuid4())
         self.revision = 0
-        self.map_id = uuid.uuid4().hex[:16]
-        self.thumbs: np.ndarray | None = None
+        self.topic = ''
+        # Running maximum of the online entries' stamps: keeps "old enough" a prefix.
+        self._cummax = np.zeros(64, np.int64)
+        self._n_online = 0
 
     def __len__(self) -> int:
         """Return the number of entries."""
-        return int(self.stamps.size)
-
-    # -- construction -----------------------------------------------------------------------
-    @classmethod
-    def empty(cls, descriptor_config: dict, calibration: Calibration) -> 'LiveMap':
-        """A map with no entries (online loop closure from scratch)."""
-        return cls(descriptor_config, calibration)
+        return len(self.db) if self.db is not None else 0
 
     @classmethod
     def read(cls, path: str | Path) -> 'LiveMap':
-        """Load a map file (raises ArtefactFormatError when missing, corrupt or foreign)."""
-        from vdna_pr_ros.maps import map_db
-        db = map_db.MapDatabase.load(path)
-        live = cls(db.descriptor_config, map_db.stored_calibration(db), db)
-        live._take(db)
-        return live
+        """Load a map file (ArtefactFormatError when missing, corrupt or of another kind)."""
+        db = MapDatabase.load(path)
+        return cls(db, db.descriptor_config, str(path))
 
-    def _take(self, db: object) -> None:
-        from vdna_pr_ros.maps import map_db
-        desc, stamps, window_stamps, poses, thumbs, map_id = map_db.live_view(db)
-        self.index = db.index()
-        self.stamps = np.asarray(stamps, np.int64)
-        self.window_stamps = [list(map(int, w)) for w in window_stamps]
-        self.poses = np.asarray(poses, np.float64)
-        self.thumbs = thumbs
-        self.n_prebuilt = len(self.stamps)
-        self.map_id = map_id
-        self.dim = desc.shape[1]
-
-    def check(self, expected: dict) -> None:
-        """Fail unless the map was built with the node's descriptor config."""
-        for key, value in expected.items():
-            require_match(f'map {key}', value, self.descriptor_config.get(key), COMPAT_HINT)
+    def check(self, expected: dict, seq_len: int, online: bool) -> None:
+        """Fail unless the map was built with the node's descriptor settings."""
+        if self.db is None:
+            return
+        self.db.check_compatible(expected, f'map file {self.path!r}')
+        if online and self.db.seq_len != seq_len:
+            raise ConfigError(
+                f'map file {self.path!r} holds windows of {self.db.seq_len} frames but '
+                f'vdna.seq_len is {seq_len}: online entries must have the map\'s length; set '
+                f'vdna.seq_len:={self.db.seq_len} or start without node.online')
 
     # -- search -----------------------------------------------------------------------------
     def searchable(self, query_stamp_ns: int, exclude_ns: int, exclude_entries: int) -> int:
-        """Entries a query may match: every prebuilt one plus online ones old enough.
+        """Entries a query may match: every prebuilt one plus the online ones old enough.
 
-        An online entry is searchable when its stamp is at least ``exclude_ns`` before the query
-        and it is not among the newest ``exclude_entries`` online entries. A running maximum of
-        the stamps keeps this a prefix even if stamps jumped back.
+        An online entry qualifies when its newest frame is at least ``exclude_ns`` older than
+        the query and it is not among the newest ``exclude_entries`` online entries.
         """
-        n_online = self._online_cummax.size
-        old_enough = int(np.searchsorted(self._online_cummax, query_stamp_ns - exclude_ns,
-                                         side='right'))
-        return self.n_prebuilt + max(0, min(old_enough, n_online - exclude_entries))
+        n_online = self._n_online
+        old = int(np.searchsorted(self._cummax[:n_online], query_stamp_ns - exclude_ns,
+                                  side='right'))
+        return self.n_prebuilt + max(0, min(old, n_online - exclude_entries))
 
     def search(self, query: np.ndarray, k: int, max_entry: int) -> list[dict]:
         """Best-first candidates among entries ``< max_entry``."""
-        if self.index is None or max_entry <= 0:
+        if self.db is None or max_entry <= 0:
             return []
-        dist, idx = self.index.search(query, min(k, max_entry), max_entry=max_entry)
-        out = []
-        for d, i in zip(dist[0], idx[0]):
-            if i < 0:
-                continue
-            pose = self.poses[i]
-            out.append({'entry': int(i), 'stamp_ns': int(self.stamps[i]), 'distance': float(d),
-                        'origin': 'map' if i < self.n_prebuilt else 'online',
-                        'pose': pose if np.isfinite(pose[:3]).all() else None})
-        return out
+        dist, idx = self.db.search(query, min(k, max_entry), max_entry=max_entry)
+        keep = idx[0] >= 0
+        idx, dist = idx[0][keep], dist[0][keep]
+        stamps = self.db.stamps_ns[idx, -1]
+        poses = self.db.poses[idx]
+        return [{'entry': int(i), 'stamp_ns': int(s), 'distance': float(d),
+                 'origin': 'map' if i < self.n_prebuilt else 'online',
+                 'pose': p if np.isfinite(p[:3]).all() else None}
+                for i, s, d, p in zip(idx, stamps, dist, poses)]
 
     # -- online -----------------------------------------------------------------------------
     def add(self, descriptor: np.ndarray, window_stamps: list[int],
             pose: np.ndarray | None) -> int:
-        """Append one online entry (stamped by its newest frame); return its index."""
-        descriptor = np.asarray(descriptor, np.float32).reshape(1, -1)
-        if self.index is None:
-            self.index = SearchIndex(descriptor.shape[1], kind='auto')
-        self.index.add(descriptor)
+        """Append one window (stamped by its newest frame); return its entry number."""
+        descriptor = np.asarray(descriptor, np.float32).reshape(-1)
+        if self.db is None:
+            self.db = MapDatabase(descriptor.size, len(window_stamps), self.descriptor_config,
+                                  notes='built online by vpr_node', map_id=self.map_id)
+        position = orientation = None
+        if pose is not None and np.isfinite(pose[:3]).all():
+            position = [float(v) for v in pose[:3]]
+            if len(pose) >= 7 and np.isfinite(pose[3:7]).all():
+                orientation = [float(v) for v in pose[3:7]]
+        entry = self.db.append(descriptor, EntryMeta(
+            stamps_ns=[int(s) for s in window_stamps], source=ONLINE_SOURCE, topic=self.topic,
+            position=position, orientation=orientation))
         stamp = int(window_stamps[-1])
-        self.stamps = _grow(self.stamps, np.array([stamp]))
-        self.window_stamps.append([int(s) for s in window_stamps])
-        row = np.full((1, 7), np.nan)
-        if pose is not None:
-            row[0, :len(pose)] = np.asarray(pose, np.float64)[:7]
-        self.poses = _grow(self.poses, row)
-        last = self._online_cummax[-1] if self._online_cummax.size else stamp
-        self._online_cummax = _grow(self._online_cummax, np.array([max(last, stamp)]))
+        n = self._n_online
+        if n == self._cummax.size:
+            self._cummax = np.concatenate([self._cummax, np.zeros_like(self._cummax)])
+        self._cummax[n] = max(int(self._cummax[n - 1]), stamp) if n else stamp
+        self._n_online = n + 1
         self.revision += 1
-        return len(self) - 1
+        return entry
 
     def info(self, searched: int, frame_id: str) -> dict:
         """The ``map`` block of a candidates document."""
         return {'id': self.map_id, 'version': self.revision, 'size': len(self),
                 'searched': int(searched), 'frame_id': frame_id}
 
-    def thumbnail(self, entry: int) -> np.ndarray | None:
-        """RGB thumbnail stored with a prebuilt entry, if the map has them."""
-        if self.thumbs is None or entry >= self.n_prebuilt:
-            return None
-        return np.asarray(self.thumbs[entry])
-
     def save(self, path: str | Path) -> None:
         """Write every entry (prebuilt and online) as a map file, atomically."""
-        from vdna_pr_ros.maps import map_db
-        map_db.save_live(self, path)
+        if self.db is None:
+            raise ConfigError(f'the map is empty: nothing to save to {str(path)!r} yet')
+        self.db.save(path)

@@ -181,15 +181,18 @@ class LiveClient:
         self.publisher.publish(msg)
 
     def play(self, msgs: Sequence[Any], rate_hz: float, restamp: bool = False,
-             stamp_offset_ns: int = 0, on_sent: Callable[[int, int], None] | None = None) -> float:
+             stamp_offset_ns: int = 0, on_sent: Callable[[int, int], None] | None = None,
+             lockstep_after: int | None = None, lockstep_timeout: float = 10.0) -> float:
         """Publish ``msgs`` at ``rate_hz`` (absolute schedule, no drift); return seconds taken.
 
         ``restamp`` replaces each header stamp with the wall-clock time of publication (for
         end-to-end latency); otherwise ``stamp_offset_ns`` is added to the recorded stamp.
-        ``on_sent(i, stamp_ns)`` is called after each message.
+        ``on_sent(i, stamp_ns)`` is called after each message. With ``lockstep_after`` = L - 1,
+        every message from the L-th on waits (up to ``lockstep_timeout`` s) for the node's
+        next candidates document, so a slow machine slows the replay instead of dropping frames.
         """
         period = 1.0 / rate_hz
-        start = time.monotonic()
+        start = t0 = time.monotonic()
         for i, msg in enumerate(msgs):
             delay = start + i * period - time.monotonic()
             if delay > 0:
@@ -197,11 +200,15 @@ class LiveClient:
             stamp = time.time_ns() if restamp else messages.time_to_ns(msg.header.stamp) \
                 + stamp_offset_ns
             original = msg.header.stamp
+            before = len(self.docs)
             self.publish(msg, stamp)
             msg.header.stamp = original
             if on_sent is not None:
                 on_sent(i, stamp)
-        return time.monotonic() - start
+            if lockstep_after is not None and i >= lockstep_after:
+                self.wait_for_docs(before + 1, lockstep_timeout)
+                start = time.monotonic() - (i + 1) * period
+        return time.monotonic() - t0
 
     def wait_for_docs(self, count: int, timeout: float) -> bool:
         """Wait until ``count`` candidate documents arrived (True) or ``timeout`` s passed."""

@@ -8,10 +8,15 @@ from __future__ import annotations
 
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from vdna_pr_ros.errors import ActivationError
+from vdna_pr_ros.vdna import kernels
 from vdna_pr_ros.vdna.calibration import Calibration, check_finite
+
+
+NUMPY_DTYPES = {torch.uint8: np.uint8, torch.int16: np.int16, torch.int32: np.int32}
 
 
 def count_dtype(positions: Sequence[int]) -> torch.dtype:
@@ -23,10 +28,13 @@ def count_dtype(positions: Sequence[int]) -> torch.dtype:
 class Binner:
     """Bins per-layer activations into per-neuron histograms under one calibration."""
 
-    def __init__(self, calibration: Calibration) -> None:
+    def __init__(self, calibration: Calibration, compiled: bool = True) -> None:
         self.calibration = calibration
+        self.compiled = compiled
         self.bins = calibration.bins
-        self._scale = (calibration.bins / (calibration.hi - calibration.lo)).float()
+        self._width = (calibration.hi - calibration.lo).float()
+        self._lo_np = calibration.lo.float().numpy()
+        self._width_np = self._width.numpy()
         self._lo = calibration.lo.float()
         n = calibration.n_neurons
         self._neuron_offset = torch.arange(n, dtype=torch.int64) * self.bins
@@ -39,8 +47,11 @@ class Binner:
     def bin_batch(self, layers: Sequence[torch.Tensor], check: bool = True) -> torch.Tensor:
         """Return (batch, neurons, bins) counts for per-layer (batch, neurons_l, positions_l).
 
-        Bin index arithmetic is uniform, so ``floor`` replaces a bucketize; one bincount over the
-        flattened indices of all layers and frames then fills every histogram at once.
+        The bin index is ``(x - lo) * bins / (hi - lo)`` truncated, the same float32 arithmetic
+        as ``torch.histc``, so counts are identical to a per-neuron histc loop. Every position
+        of every neuron of a layer is then counted by one accumulating ``index_put_`` into a
+        small-integer buffer (no int64 bincount output to allocate and narrow). With numba
+        (``compiled``) both steps are fused into one compiled pass, see :mod:`.kernels`.
         """
         calib = self.calibration
         widths = tuple(a.shape[1] for a in layers)
@@ -48,22 +59,35 @@ class Binner:
             raise ActivationError(
                 f'activations have {widths} neurons per layer, the calibration expects '
                 f'{tuple(calib.neurons_per_layer)} (layers {list(calib.layer_names)})')
+        dtype = count_dtype([a.shape[2] for a in layers])
+        if self.compiled and kernels.bin_layer is not None:
+            out, bad = kernels.bin_layers_compiled([a.numpy() for a in layers], self._lo_np,
+                                                   self._width_np, self.bins,
+                                                   NUMPY_DTYPES[dtype])
+            if bad and check:
+                check_finite(layers, calib.layer_names)  # raises, naming the layer
+            return torch.from_numpy(out)
         if check:
             check_finite(layers, calib.layer_names)
+        return self._bin_torch(layers, dtype)
+
+    def _bin_torch(self, layers: Sequence[torch.Tensor], dtype: torch.dtype) -> torch.Tensor:
         batch = layers[0].shape[0]
-        n_total = calib.n_neurons
-        flat, start = [], 0
+        n_total = self.calibration.n_neurons
+        out = torch.zeros(batch * n_total * self.bins, dtype=dtype)
+        one = torch.ones((), dtype=dtype)
+        frame_offset = (torch.arange(batch, dtype=torch.int64) * (n_total * self.bins))
+        start = 0
         for act in layers:
             stop = start + act.shape[1]
-            idx = ((act - self._lo[start:stop, None]) * self._scale[start:stop, None]).floor_()
-            idx = idx.clamp_(0, self.bins - 1).to(torch.int64)
+            pos = act - self._lo[start:stop, None]
+            pos.mul_(self.bins).div_(self._width[start:stop, None])
+            idx = pos.to(torch.int64).clamp_(0, self.bins - 1)
             idx += self._neuron_offset[start:stop, None]
-            idx += (torch.arange(batch, dtype=torch.int64) * (n_total * self.bins))[:, None, None]
-            flat.append(idx.reshape(-1))
+            idx += frame_offset[:, None, None]
+            out.index_put_((idx.reshape(-1),), one.expand(idx.numel()), accumulate=True)
             start = stop
-        counts = torch.bincount(torch.cat(flat), minlength=batch * n_total * self.bins)
-        dtype = count_dtype([a.shape[2] for a in layers])
-        return counts.view(batch, n_total, self.bins).to(dtype)
+        return out.view(batch, n_total, self.bins)
 
 
 def normalise(counts: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import torch
 
+from vdna_pr_ros.vdna import kernels
 from vdna_pr_ros.vdna.histogram import normalise
 
 
@@ -36,10 +37,15 @@ class SlidingWindow:
     def push(self, counts: torch.Tensor, stamp_ns: int = 0) -> None:
         """Add one frame's (neurons, bins) counts, evicting the oldest when full."""
         slot = self._ring[self._next]
-        if self.full:
-            self._sum -= slot
-        slot.copy_(counts)
-        self._sum += slot
+        if kernels.replace_frame is not None:
+            # one fused pass: sum += new - oldest; ring slot = new
+            kernels.replace_frame(self._sum.view(-1).numpy(), slot.view(-1).numpy(),
+                                  counts.to(slot.dtype).reshape(-1).numpy(), self.full)
+        else:
+            if self.full:
+                self._sum -= slot
+            slot.copy_(counts)
+            self._sum += slot
         self._stamps[self._next] = int(stamp_ns)
         self._next = (self._next + 1) % self.seq_len
         self._filled = min(self._filled + 1, self.seq_len)

@@ -1,0 +1,449 @@
+"""Map database: one descriptor per window of frames, its metadata, and a lazily built index.
+
+File format (one file, written atomically by :func:`vdna_pr_ros.artefacts.save_artefact`, i.e.
+``torch.save`` of ``{'meta': ..., 'tensors': ...}``; read back with ``weights_only=True``):
+
+``meta``
+    ``kind='map'``, ``format_version=1``, ``map_id`` (uuid4 string), ``created`` (ISO 8601,
+    UTC), ``notes`` (str, e.g. ``'domain calibration on the map traverse'``), ``dim`` and
+    ``seq_len`` (ints), ``size`` (number of entries n), ``descriptor_config`` (the caller's
+    dict: backbone id, calibration id/hash, method, checkpoint id, L, neuron selection, bins,
+    ...; plain str/int/float/bool/None/list/dict values only), ``source_names`` and
+    ``topic_names`` (lists of distinct strings, indexed by ``source_ids`` / ``topic_ids``),
+    ``frame_names`` (flat list of n * seq_len strings, row-major; ``''`` when unknown).
+``tensors``
+    ``descriptors`` float32 (n, dim); ``stamps_ns`` int64 (n, seq_len), the window's frame
+    stamps in nanoseconds; ``frame_indices`` int64 (n, seq_len), each frame's index within
+    its source (-1 when unknown); ``poses`` float64 (n, 7), ``x y z qx qy qz qw`` (metres in
+    the map frame, quaternion in ROS order), a row of NaN when the pose is unknown;
+    ``source_ids`` and ``topic_ids`` int32 (n,).
+
+Entry ``i`` is row ``i`` of every array; entries keep their insertion order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import datetime
+import logging
+from pathlib import Path
+from typing import Any, Sequence
+import uuid
+
+import numpy as np
+import torch
+
+from vdna_pr_ros.artefacts import load_artefact, save_artefact
+from vdna_pr_ros.errors import (
+    ArtefactFormatError, ConfigError, IncompatibleArtefactError)
+from vdna_pr_ros.maps.search import as_descriptor_matrix, SearchIndex
+
+LOG = logging.getLogger(__name__)
+
+MAP_KIND = 'map'
+MAP_FORMAT_VERSION = 1
+_MISSING = object()
+
+
+@dataclass(frozen=True)
+class EntryMeta:
+    """Metadata of one window given to :meth:`MapDatabase.append`."""
+
+    #: Stamps of the window's ``seq_len`` frames, nanoseconds.
+    stamps_ns: Sequence[int]
+    #: Bag path, image folder, or any name of where the frames came from.
+    source: str = ''
+    #: Image topic ('' for image folders).
+    topic: str = ''
+    #: Per-frame names (file names, or e.g. ``frame_id``); empty: unknown.
+    frame_names: Sequence[str] = ()
+    #: Per-frame index within the source; empty: unknown (-1).
+    frame_indices: Sequence[int] = ()
+    #: ``(x, y, z)`` in metres, map frame; ``None``: unknown.
+    position: Sequence[float] | None = None
+    #: Quaternion ``(x, y, z, w)``; ``None`` with a position means identity.
+    orientation: Sequence[float] | None = None
+
+
+@dataclass(frozen=True)
+class MapEntry:
+    """One stored entry, as returned by :meth:`MapDatabase.entry`."""
+
+    index: int
+    stamps_ns: tuple[int, ...]
+    source: str
+    topic: str
+    frame_names: tuple[str, ...]
+    frame_indices: tuple[int, ...]
+    #: ``(x, y, z)`` or ``None`` when unknown.
+    position: tuple[float, float, float] | None
+    #: ``(qx, qy, qz, qw)`` or ``None`` when unknown.
+    orientation: tuple[float, float, float, float] | None
+
+
+def plain_config(value: Any, where: str = 'descriptor_config') -> Any:
+    """Return ``value`` made of str/int/float/bool/None/list/dict only (tuples become lists)."""
+    if value is None or isinstance(value, (str, bool, int, float)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [plain_config(v, f'{where}[{i}]') for i, v in enumerate(value)]
+    if isinstance(value, dict):
+        bad = [k for k in value if not isinstance(k, str)]
+        if bad:
+            raise ConfigError(f'{where}: keys must be strings, got {bad!r}')
+        return {k: plain_config(v, f'{where}.{k}') for k, v in value.items()}
+    raise ConfigError(
+        f'{where}: {value!r} ({type(value).__name__}) cannot be stored in a map file; use '
+        f'str, int, float, bool, None, lists or dicts (e.g. str(path), a hash string)')
+
+
+class _Rows:
+    """A growable array of rows with amortised O(1) appends (capacity grows 1.5x)."""
+
+    def __init__(self, initial: np.ndarray) -> None:
+        self._buf = initial
+        self._n = initial.shape[0]
+
+    def extend(self, rows: np.ndarray) -> None:
+        need = self._n + rows.shape[0]
+        if need > self._buf.shape[0]:
+            cap = max(need, int(self._buf.shape[0] * 1.5) + 16)
+            grown = np.empty((cap,) + self._buf.shape[1:], self._buf.dtype)
+            grown[:self._n] = self._buf[:self._n]
+            self._buf = grown
+        self._buf[self._n:need] = rows
+        self._n = need
+
+    @property
+    def view(self) -> np.ndarray:
+        return self._buf[:self._n]
+
+
+def _per_entry(value: str | Sequence[str], n: int, what: str) -> list[str]:
+    if isinstance(value, str):
+        return [value] * n
+    values = [str(v) for v in value]
+    if len(values) != n:
+        raise IncompatibleArtefactError(f'{what}: got {len(values)} values for {n} entries')
+    return values
+
+
+class MapDatabase:
+    """Descriptors of a map traverse with per-entry metadata (see the module docstring)."""
+
+    def __init__(self, dim: int, seq_len: int, descriptor_config: dict | None = None, *,
+                 notes: str = '', map_id: str | None = None, created: str | None = None) -> None:
+        """Create an empty map for ``dim``-sized descriptors of ``seq_len``-frame windows."""
+        for name, value in (('dim', dim), ('seq_len', seq_len)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f'map {name} must be an integer >= 1, got {value!r}')
+        if not isinstance(notes, str):
+            raise ConfigError(f'map notes must be a string, got {notes!r}')
+        self._dim, self._seq_len = int(dim), int(seq_len)
+        self._config = plain_config(dict(descriptor_config or {}))
+        self.notes = notes
+        self.map_id = map_id or str(uuid.uuid4())
+        self.created = created or datetime.datetime.now(datetime.timezone.utc).isoformat()
+        self._desc = _Rows(np.zeros((0, self._dim), np.float32))
+        self._stamps = _Rows(np.zeros((0, self._seq_len), np.int64))
+        self._frame_idx = _Rows(np.zeros((0, self._seq_len), np.int64))
+        self._names = _Rows(np.zeros((0, self._seq_len), object))
+        self._poses = _Rows(np.zeros((0, 7), np.float64))
+        self._source_ids = _Rows(np.zeros(0, np.int32))
+        self._topic_ids = _Rows(np.zeros(0, np.int32))
+        self._source_names: list[str] = []
+        self._topic_names: list[str] = []
+        self._index: SearchIndex | None = None
+        self._index_key: tuple | None = None
+
+    # -- read access ------------------------------------------------------------------------
+    def __len__(self) -> int:
+        """Return the number of entries."""
+        return self._desc.view.shape[0]
+
+    def __repr__(self) -> str:
+        """Summarise the map."""
+        return (f'MapDatabase(id={self.map_id!r}, entries={len(self)}, dim={self._dim}, '
+                f'seq_len={self._seq_len}, has_poses={self.has_poses})')
+
+    @property
+    def dim(self) -> int:
+        """Descriptor dimension."""
+        return self._dim
+
+    @property
+    def seq_len(self) -> int:
+        """Frames per window (L)."""
+        return self._seq_len
+
+    @property
+    def descriptor_config(self) -> dict:
+        """A copy of the descriptor configuration the map was built with."""
+        return plain_config(self._config)
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """Descriptors, float32 (n, dim), as a read-only view."""
+        return self._readonly(self._desc.view)
+
+    @property
+    def stamps_ns(self) -> np.ndarray:
+        """Int64 (n, seq_len) frame stamps in nanoseconds."""
+        return self._readonly(self._stamps.view)
+
+    @property
+    def frame_indices(self) -> np.ndarray:
+        """Int64 (n, seq_len) frame indices within each source (-1: unknown)."""
+        return self._readonly(self._frame_idx.view)
+
+    @property
+    def frame_names(self) -> np.ndarray:
+        """Object (n, seq_len) array of frame names ('' when unknown)."""
+        return self._readonly(self._names.view)
+
+    @property
+    def poses(self) -> np.ndarray:
+        """Float64 (n, 7) ``x y z qx qy qz qw``; rows of NaN where unknown."""
+        return self._readonly(self._poses.view)
+
+    @property
+    def pose_known(self) -> np.ndarray:
+        """Bool (n,): whether each entry has a pose."""
+        return ~np.isnan(self._poses.view[:, 0])
+
+    @property
+    def has_poses(self) -> bool:
+        """Whether the map is non-empty and every entry has a pose."""
+        return len(self) > 0 and bool(self.pose_known.all())
+
+    @property
+    def source_ids(self) -> np.ndarray:
+        """Int32 (n,) index of each entry's source into :attr:`source_names`."""
+        return self._readonly(self._source_ids.view)
+
+    @property
+    def source_names(self) -> tuple[str, ...]:
+        """Distinct sources, in order of first appearance."""
+        return tuple(self._source_names)
+
+    @property
+    def topic_ids(self) -> np.ndarray:
+        """Int32 (n,) index of each entry's topic into :attr:`topic_names`."""
+        return self._readonly(self._topic_ids.view)
+
+    @property
+    def topic_names(self) -> tuple[str, ...]:
+        """Distinct topics, in order of first appearance."""
+        return tuple(self._topic_names)
+
+    @staticmethod
+    def _readonly(arr: np.ndarray) -> np.ndarray:
+        view = arr.view()
+        view.flags.writeable = False
+        return view
+
+    def entry(self, i: int) -> MapEntry:
+        """Return the metadata of entry ``i``."""
+        n = len(self)
+        if isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < n:
+            raise ConfigError(f'map entry {i!r} does not exist; the map has {n} entries')
+        pose = self._poses.view[i]
+        known = not np.isnan(pose[0])
+        return MapEntry(
+            index=int(i), stamps_ns=tuple(int(s) for s in self._stamps.view[i]),
+            source=self._source_names[self._source_ids.view[i]],
+            topic=self._topic_names[self._topic_ids.view[i]],
+            frame_names=tuple(self._names.view[i]),
+            frame_indices=tuple(int(s) for s in self._frame_idx.view[i]),
+            position=tuple(float(v) for v in pose[:3]) if known else None,
+            orientation=tuple(float(v) for v in pose[3:]) if known else None)
+
+    # -- adding -----------------------------------------------------------------------------
+    def append(self, descriptor: Any, meta: EntryMeta) -> int:
+        """Add one window's descriptor (dim,) and metadata; return its entry index."""
+        pose = None
+        if meta.position is not None:
+            orient = (0.0, 0.0, 0.0, 1.0) if meta.orientation is None else meta.orientation
+            pose = [[*meta.position, *orient]]
+        self.extend(
+            descriptor, [list(meta.stamps_ns)],
+            source=meta.source, topic=meta.topic,
+            frame_names=[list(meta.frame_names)] if len(meta.frame_names) else None,
+            frame_indices=[list(meta.frame_indices)] if len(meta.frame_indices) else None,
+            poses=pose)
+        return len(self) - 1
+
+    def extend(self, descriptors: Any, stamps_ns: Any, source: str | Sequence[str] = '',
+               topic: str | Sequence[str] = '', frame_names: Any = None,
+               frame_indices: Any = None, poses: Any = None) -> range:
+        """Add n entries at once; arrays are (n, dim), (n, seq_len) and (n, 7); return indices.
+
+        ``source``/``topic``: one string for all entries or one per entry. ``frame_names``,
+        ``frame_indices`` and ``poses`` may be None (unknown); pose rows may be NaN.
+        """
+        desc = as_descriptor_matrix(descriptors, self._dim, 'map descriptors')
+        n = desc.shape[0]
+        stamps = self._window_array(stamps_ns, n, np.int64, 'stamps_ns')
+        idx = (np.full((n, self._seq_len), -1, np.int64) if frame_indices is None
+               else self._window_array(frame_indices, n, np.int64, 'frame_indices'))
+        names = (np.full((n, self._seq_len), '', object) if frame_names is None
+                 else self._window_array(frame_names, n, object, 'frame_names'))
+        pose_arr = self._pose_array(poses, n)
+        src = self._codes(_per_entry(source, n, 'source'), self._source_names)
+        top = self._codes(_per_entry(topic, n, 'topic'), self._topic_names)
+        start = len(self)
+        if self._index is not None:
+            self._index.add(desc)  # first: a failing add must leave the map unchanged
+        for rows, new in ((self._desc, desc), (self._stamps, stamps), (self._frame_idx, idx),
+                          (self._names, names.astype(str).astype(object)),
+                          (self._poses, pose_arr), (self._source_ids, src),
+                          (self._topic_ids, top)):
+            rows.extend(new)
+        return range(start, start + n)
+
+    def _window_array(self, value: Any, n: int, dtype: Any, what: str) -> np.ndarray:
+        try:
+            arr = np.asarray(value, dtype=dtype)
+        except (TypeError, ValueError) as err:
+            raise IncompatibleArtefactError(f'map {what}: cannot read {value!r} ({err})') from err
+        if arr.shape != (n, self._seq_len):
+            raise IncompatibleArtefactError(
+                f'map {what}: expected shape ({n}, {self._seq_len}) (entries, frames per '
+                f'window), got {arr.shape!r}')
+        return arr
+
+    @staticmethod
+    def _pose_array(poses: Any, n: int) -> np.ndarray:
+        if poses is None:
+            return np.full((n, 7), np.nan)
+        arr = np.asarray(poses, dtype=np.float64)
+        if arr.shape != (n, 7):
+            raise IncompatibleArtefactError(
+                f'map poses: expected shape ({n}, 7) (x y z qx qy qz qw), got {arr.shape!r}')
+        nan = np.isnan(arr)
+        if np.any(nan.any(axis=1) != nan.all(axis=1)) or np.isinf(arr).any():
+            raise IncompatibleArtefactError(
+                'map poses: each row must be all finite (known pose) or all NaN (unknown)')
+        return arr
+
+    @staticmethod
+    def _codes(values: list[str], names: list[str]) -> np.ndarray:
+        """Map strings to indices into ``names``, appending unseen ones."""
+        uniq, inverse = np.unique(np.asarray(values, dtype=object).astype(str),
+                                  return_inverse=True)
+        lookup = {name: i for i, name in enumerate(names)}
+        for name in uniq:
+            if name not in lookup:
+                lookup[name] = len(names)
+                names.append(str(name))
+        table = np.array([lookup[name] for name in uniq], np.int32)
+        return table[inverse.reshape(-1)] if len(values) else np.zeros(0, np.int32)
+
+    # -- search -----------------------------------------------------------------------------
+    def index(self, kind: str = 'auto', auto_threshold: int = 20000, rerank: int = 100,
+              **options: Any) -> SearchIndex:
+        """Return the :class:`SearchIndex` over the map, built on first use, kept in sync.
+
+        Calling again with other settings rebuilds it. ``options`` go to SearchIndex.
+        """
+        key = (kind, auto_threshold, rerank, tuple(sorted(options.items())))
+        if self._index is None or key != self._index_key:
+            index = SearchIndex(self._dim, kind=kind, auto_threshold=auto_threshold,
+                                rerank=rerank, **options)
+            if len(self):
+                index.add(self._desc.view)
+            self._index, self._index_key = index, key
+        return self._index
+
+    def search(self, queries: Any, k: int, max_entry: int | None = None,
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """Return the k nearest entries (SearchIndex.search); build the default index if needed."""
+        index = self._index if self._index is not None else self.index()
+        return index.search(queries, k, max_entry=max_entry)
+
+    # -- compatibility, saving, loading -----------------------------------------------------
+    def check_compatible(self, expected: dict, where: str = '') -> None:
+        """Raise IncompatibleArtefactError listing every key of ``expected`` the map differs in.
+
+        Only keys present in ``expected`` are compared; keys only the map has are ignored.
+        """
+        expected = plain_config(dict(expected), 'expected descriptor_config')
+        diffs = []
+        for key in sorted(expected):
+            found = self._config.get(key, _MISSING)
+            if found != expected[key]:
+                shown = 'nothing (key absent)' if found is _MISSING else repr(found)
+                diffs.append(f'{key}: map has {shown}, expected {expected[key]!r}')
+        if diffs:
+            name = where or f'map {self.map_id}'
+            raise IncompatibleArtefactError(
+                f'{name} was built with another descriptor configuration: ' + '; '.join(diffs)
+                + '. Rebuild the map with the current settings, or run with the settings '
+                'the map was built with.')
+
+    def _payload(self) -> tuple[dict, dict]:
+        """Return the ``(meta, tensors)`` written by :meth:`save`."""
+        meta = {
+            'map_id': self.map_id, 'created': self.created, 'notes': str(self.notes),
+            'dim': self._dim, 'seq_len': self._seq_len, 'size': len(self),
+            'descriptor_config': self._config, 'source_names': list(self._source_names),
+            'topic_names': list(self._topic_names),
+            'frame_names': [str(v) for v in self._names.view.ravel()]}
+        arrays = {'descriptors': self._desc.view, 'stamps_ns': self._stamps.view,
+                  'frame_indices': self._frame_idx.view, 'poses': self._poses.view,
+                  'source_ids': self._source_ids.view, 'topic_ids': self._topic_ids.view}
+        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        return meta, tensors
+
+    def save(self, path: str | Path) -> None:
+        """Write the map to ``path`` atomically (the previous file survives a failed write)."""
+        meta, tensors = self._payload()
+        save_artefact(path, MAP_KIND, MAP_FORMAT_VERSION, meta, tensors)
+        LOG.info('saved map %s (%d entries) to %s', self.map_id, len(self), path)
+
+    @classmethod
+    def load(cls, path: str | Path, expected_descriptor_config: dict | None = None,
+             ) -> 'MapDatabase':
+        """Read a map file; with ``expected_descriptor_config``, check it (check_compatible)."""
+        meta, tensors = load_artefact(path, MAP_KIND, MAP_FORMAT_VERSION)
+        try:
+            db = cls._from_payload(meta, tensors)
+        except (KeyError, TypeError, ValueError, AttributeError, ConfigError,
+                IncompatibleArtefactError) as err:
+            raise ArtefactFormatError(
+                f'map file {str(path)!r} is inconsistent or damaged ({type(err).__name__}: '
+                f'{err}); rebuild it') from err
+        if expected_descriptor_config is not None:
+            db.check_compatible(expected_descriptor_config, f'map file {str(path)!r}')
+        return db
+
+    @classmethod
+    def _from_payload(cls, meta: dict, tensors: dict) -> 'MapDatabase':
+        db = cls(meta['dim'], meta['seq_len'], meta['descriptor_config'], notes=meta['notes'],
+                 map_id=meta['map_id'], created=meta['created'])
+        n, length = int(meta['size']), db.seq_len
+        expected = {'descriptors': ((n, db.dim), np.float32), 'stamps_ns': ((n, length), np.int64),
+                    'frame_indices': ((n, length), np.int64), 'poses': ((n, 7), np.float64),
+                    'source_ids': ((n,), np.int32), 'topic_ids': ((n,), np.int32)}
+        arr = {k: tensors[k].numpy() for k in expected}
+        bad = {k: (a.shape, str(a.dtype)) for k, a in arr.items()
+               if a.shape != expected[k][0] or a.dtype != expected[k][1]}
+        sources, topics = list(meta['source_names']), list(meta['topic_names'])
+        if bad or _out_of_range(arr['source_ids'], sources) or _out_of_range(
+                arr['topic_ids'], topics) or len(meta['frame_names']) != n * length:
+            raise ValueError(f'arrays {bad or "ok"} for {n} entries, or ids / frame names '
+                             f'do not match the entries')
+        names = np.empty(n * length, object)
+        names[:] = meta['frame_names']
+        db._source_names, db._topic_names = sources, topics
+        db._desc, db._stamps = _Rows(arr['descriptors']), _Rows(arr['stamps_ns'])
+        db._frame_idx, db._poses = _Rows(arr['frame_indices']), _Rows(arr['poses'])
+        db._source_ids, db._topic_ids = _Rows(arr['source_ids']), _Rows(arr['topic_ids'])
+        db._names = _Rows(names.reshape(n, length))
+        return db
+
+
+def _out_of_range(ids: np.ndarray, names: list) -> bool:
+    return bool(ids.size) and (int(ids.min()) < 0 or int(ids.max()) >= len(names))

@@ -1,0 +1,79 @@
+"""Compiled binning kernel: one fused pass computes each activation's bin and counts it.
+
+The torch path in :mod:`.histogram` makes several full passes (subtract, scale, convert,
+offset, scatter) over every activation; for a fast backbone such as MobileNetV2 those passes
+cost more than the forward itself. Numba fuses them into one pass over memory with the same
+float32 arithmetic as ``torch.histc``, so counts stay identical. The loop is compiled machine
+code, not a Python loop. Without numba the torch path is used.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a pinned dependency
+    numba = None
+
+
+def _bin_layer(x, lo, width, bins, out, start):  # pragma: no cover - compiled
+    nbins = np.float32(bins)
+    last = bins - 1
+    bad = 0
+    for b in range(x.shape[0]):
+        for c in range(x.shape[1]):
+            left = lo[c]
+            span = width[c]
+            row = start + c
+            for p in range(x.shape[2]):
+                value = x[b, c, p]
+                if not np.isfinite(value):
+                    bad += 1
+                    continue
+                pos = (value - left) * nbins / span
+                i = int(pos) if pos > 0 else 0
+                if i > last:
+                    i = last
+                out[b, row, i] += 1
+    return bad
+
+
+if numba is not None:
+    bin_layer = numba.njit(cache=True, nogil=True, fastmath=False)(_bin_layer)
+else:
+    bin_layer = None
+
+
+def bin_layers_compiled(layers, lo: np.ndarray, width: np.ndarray, bins: int,
+                        dtype: np.dtype) -> tuple[np.ndarray, int]:
+    """Counts (batch, neurons, bins) of per-layer float32 activations, and the non-finite count.
+
+    Non-finite values are skipped and counted in the same pass, so checking for NaN/inf costs
+    no extra pass over the activations.
+    """
+    batch = layers[0].shape[0]
+    out = np.zeros((batch, lo.shape[0], bins), dtype=dtype)
+    start = bad = 0
+    for act in layers:
+        stop = start + act.shape[1]
+        bad += bin_layer(np.ascontiguousarray(act, dtype=np.float32), lo[start:stop],
+                  width[start:stop], bins, out, start)
+        start = stop
+    return out, bad
+
+
+def _replace_frame(total, old, new, evict):  # pragma: no cover - compiled
+    for i in range(total.shape[0]):
+        value = new[i]
+        if evict:
+            total[i] += value - old[i]
+        else:
+            total[i] += value
+        old[i] = value
+
+
+if numba is not None:
+    replace_frame = numba.njit(cache=True, nogil=True)(_replace_frame)
+else:
+    replace_frame = None
