@@ -48,6 +48,16 @@ def _rejected(values: dict) -> int:
     return int(values.get('rejected_messages', 0))
 
 
+def _flood(client, msgs, rate_hz: float = 800.0) -> None:
+    """Publish as fast as a KEEP_LAST reader can take them without overwriting unread ones."""
+    start = time.monotonic()
+    for i, msg in enumerate(msgs):
+        client.publish(msg)
+        delay = start + (i + 1) / rate_hz - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+
+
 def _settled(client, timeout: float = 20.0) -> dict:
     """Latest diagnostics once the rejected count stops moving."""
     last, deadline = -1, time.monotonic() + timeout
@@ -72,12 +82,7 @@ def test_ten_thousand_malformed_raw_messages(tmp_path, monkeypatch):
         time.sleep(1.0)
         rss_before = _rss_kb(node.proc.pid)
         start = time.monotonic()
-        for i in range(N_BAD):
-            cli.publish(_bad_raw(i))
-            # Paced at 800 Hz: a KEEP_LAST reader would otherwise overwrite unread samples.
-            delay = start + (i + 1) / 800 - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+        _flood(cli, (_bad_raw(i) for i in range(N_BAD)))
         values = _settled(cli)
         assert node.proc.poll() is None, node.log()
         assert _rejected(values) >= 0.95 * N_BAD, values
@@ -114,8 +119,7 @@ def test_corrupt_compressed_messages(tmp_path, monkeypatch):
             msg = CompressedImage(format=fmt, data=data)
             msg.header.stamp = messages.ns_to_time(T0 + i)
             bad.append(msg)
-        for msg in bad:
-            cli.publish(msg)
+        _flood(cli, bad)
         values = _settled(cli)
         assert _rejected(values) >= 290, values
         for reason in ('empty', 'corrupt', 'encoding'):

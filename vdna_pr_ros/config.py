@@ -127,6 +127,8 @@ class TrainConfig:
     loss_on: str = 'head'
     #: Neurons used to describe windows while mining (0 = all); a fixed random subset.
     mining_neurons: int = 0
+    #: Neurons used for the per-epoch validation (0 = all); a fixed random subset.
+    val_neurons: int = 0
     #: Triplets per epoch (0 = one per query window with a positive).
     triplets_per_epoch: int = 0
     #: Validation descriptor that picks the best checkpoint: ``codes`` (vdna-pr) or ``head``.

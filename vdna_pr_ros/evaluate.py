@@ -47,17 +47,23 @@ class GroundTruthSpec:
 
     def frame_gt(self, map_feats: TraverseFeatures, query_feats: TraverseFeatures) -> GroundTruth:
         """Frame-level ground truth between the two traverses."""
-        nq, nm = len(query_feats), len(map_feats)
-        if self.npy:
-            return gt_from_vprbench_npy(self.npy, num_queries=nq, num_map=nm)
-        if self.csv:
-            return gt_from_csv(self.csv, num_queries=nq, num_map=nm)
         if self.radius_m is not None:
             if map_feats.poses is None or query_feats.poses is None:
                 raise DatasetError('--radius-m needs poses for both traverses (pose topics in '
                                    'the bags, or --map-poses/--query-poses CSV files)')
             return gt_from_positions(query_feats.poses[:, :2], map_feats.poses[:, :2],
                                      self.radius_m)
+        return self.frame_gt_counts(len(map_feats), len(query_feats))
+
+    def frame_gt_counts(self, nm: int, nq: int) -> GroundTruth:
+        """Frame-level ground truth that needs only the frame counts (not poses)."""
+        if self.radius_m is not None:
+            raise ConfigError('--radius-m is not supported with a saved --map yet; evaluate '
+                              'with --map-source so that both traverses\' poses are read')
+        if self.npy:
+            return gt_from_vprbench_npy(self.npy, num_queries=nq, num_map=nm)
+        if self.csv:
+            return gt_from_csv(self.csv, num_queries=nq, num_map=nm)
         if self.tolerance_frames is None:
             raise ConfigError('no ground truth given: pass --tolerance-frames, --radius-m, '
                               '--gt-npy or --gt-csv')

@@ -10,9 +10,12 @@ from vdna_pr_ros.cli.common import (add_config_options, add_source_options, conf
                                     run, source_from_args)
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.evaluate import evaluate_method, GroundTruthSpec, write_plots
-from vdna_pr_ros.evaluation import format_table, write_results_json
+from vdna_pr_ros.evaluation import (evaluate_ranking, format_table, make_results,
+                                    RECALL_VALUES, write_results_json)
 from vdna_pr_ros.features import FrameEncoder
-from vdna_pr_ros.methods import build_method, METHODS
+from vdna_pr_ros.mapping import map_backbone_config, map_calibration, map_descriptor_config
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.methods import build_method, METHODS, window_frame_ids
 from vdna_pr_ros.pipeline import calibration_for, load_backbone, traverse_features
 
 
@@ -31,6 +34,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--map-seq-len', type=int, help='frames per map window (default --seq-len)')
     p.add_argument('--query-seq-len', type=int,
                    help='frames per query window (default --seq-len)')
+    p.add_argument('--map', help='a saved map from vdna-pr-map, instead of --map-source (its '
+                   'backbone, calibration and method are used)')
     p.add_argument('--json', help='write results (documented schema) to this JSON file')
     p.add_argument('--plots', help='folder for recall@N, PR and match-strip PNGs')
     p.add_argument('--cache-dir', help='reuse/write per-frame feature caches here')
@@ -48,9 +53,13 @@ def command(args: argparse.Namespace) -> int:
         return 0
     cfg = config_from_args(args)
     map_spec, query_spec = source_from_args(args, 'map'), source_from_args(args, 'query')
-    if map_spec is None or query_spec is None:
-        raise ConfigError('--map-source and --query-source are both required')
     gt_spec = GroundTruthSpec(args.tolerance_frames, args.radius_m, args.gt_npy, args.gt_csv)
+    if args.map:
+        if query_spec is None:
+            raise ConfigError('--query-source is required with --map')
+        return _evaluate_saved_map(args, cfg, query_spec, gt_spec)
+    if map_spec is None or query_spec is None:
+        raise ConfigError('--map-source and --query-source are both required (or --map)')
     backbone = load_backbone(cfg)
     calib = calibration_for(cfg, backbone, map_spec)
     method = build_method(cfg.descriptor, calib.meta())
@@ -64,16 +73,52 @@ def command(args: argparse.Namespace) -> int:
                                   dataset=args.dataset or map_spec.path,
                                   descriptor={'backbone': backbone.describe(),
                                               'calibration': calib.source})
+    return _report(args, results, (gt, map_feats, query_feats))
+
+
+def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
+    """Score queries against a saved map with the map's own descriptor pipeline."""
+    db = MapDatabase.load(args.map)
+    cfg.backbone = map_backbone_config(db)
+    cfg.descriptor = map_descriptor_config(db)
+    backbone = load_backbone(cfg)
+    calib = map_calibration(db)
+    calib.check_backbone(backbone)
+    method = build_method(cfg.descriptor, calib.meta())
+    if not method.has_descriptor:
+        raise ConfigError(f'method {method.name!r} has no descriptors to store in a map')
+    encoder = FrameEncoder(backbone, calib, local_layer=method.local_layer)
+    query_feats = traverse_features(query_spec, encoder, cfg.backbone.batch_size,
+                                    args.cache_dir)
+    query_len = args.query_seq_len or db.seq_len
+    queries = method.window_descriptors(query_feats, query_len)
+    k = min(max(RECALL_VALUES), len(db))
+    distances, ranked = db.search(queries, k)
+    map_frames = db.frame_indices[:, -1]
+    frame_gt = gt_spec.frame_gt_counts(int(map_frames.max()) + 1, len(query_feats))
+    gt = frame_gt.subset(queries=window_frame_ids(len(query_feats), query_len),
+                         map_entries=map_frames)
+    recall, pr = evaluate_ranking(ranked, distances, gt,
+                                  [n for n in RECALL_VALUES if n <= len(db)])
+    results = make_results(method=method.name, dataset=args.dataset or args.map,
+                           map_source=args.map, query_source=query_spec.path, recall=recall,
+                           pr=pr, ranked_indices=ranked, ranked_distances=distances,
+                           num_map=len(db), ground_truth=gt_spec.describe(),
+                           descriptor={**db.descriptor_config, 'query_seq_len': query_len})
+    return _report(args, results, None)
+
+
+def _report(args, results: dict, plot_inputs) -> int:
     print(format_table(results))
     rec = results['recall']['all_queries']
     print(f'Recall@1 {100 * rec["1"]:.1f}  Recall@5 {100 * rec["5"]:.1f}  (all '
           f'{results["counts"]["queries"]} queries; map {results["counts"]["map_entries"]} '
-          f'windows; PR AUC {results["pr"]["auc"]:.3f})')
+          f'entries; PR AUC {results["pr"]["auc"]:.3f})')
     if args.json:
         write_results_json(args.json, results)
         print(f'wrote {args.json}')
-    if args.plots:
-        for path in write_plots(results, gt, map_feats, query_feats, args.plots):
+    if args.plots and plot_inputs is not None:
+        for path in write_plots(results, *plot_inputs, args.plots):
             print(f'wrote {path}')
     return 0
 

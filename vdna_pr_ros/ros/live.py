@@ -1,14 +1,18 @@
 """What the node does with one decoded frame, without any ROS: window, descriptor, search, add.
 
-:class:`LivePipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone, calibration,
-method, map) and fails fast with a :class:`~vdna_pr_ros.errors.VdnaPrError` whose message says
-what to fix. :meth:`LivePipeline.process` returns a :class:`Result` for every full window: the ranked
-candidates among the searchable map entries and, in online loop-closure mode, whether the window
+:class:`LivePipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone,
+calibration, method, map) and fails fast with a :class:`~vdna_pr_ros.errors.VdnaPrError` whose
+message says what to fix. A map from ``vdna-pr-map`` records how it was built, so sections the
+user left at their defaults (``backbone``, ``descriptor``, ``vdna.seq_len``, the calibration)
+are taken from the map, and explicit ones are checked against it.
+:meth:`LivePipeline.process` returns a :class:`Result` for every full window: the ranked
+candidates among the searchable entries and, in online loop-closure mode, whether the window
 was added to the map.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import logging
 from pathlib import Path
@@ -17,9 +21,12 @@ import cv2
 import numpy as np
 
 from vdna_pr_ros.backbones.base import Backbone
-from vdna_pr_ros.config import Config
+from vdna_pr_ros.config import BackboneConfig, Config, DescriptorConfig, VdnaConfig
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.features import FrameEncoder
+from vdna_pr_ros.mapping import (
+    compat_subset, descriptor_config, map_backbone_config, map_calibration,
+    map_descriptor_config)
 from vdna_pr_ros.methods import build_method, Method
 from vdna_pr_ros.pipeline import calibration_for, load_backbone
 from vdna_pr_ros.ros.live_map import LiveMap
@@ -45,27 +52,33 @@ class Result:
     timings: dict = field(default_factory=dict)
 
 
-def load_calibration(cfg: Config, backbone: Backbone,
-                     map_calibration: Calibration | None) -> Calibration:
+def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
+    """Fill the sections left at their defaults with the settings the map was built with."""
+    db = stored.db
+    record = db.descriptor_config
+    changes = {}
+    if cfg.backbone == BackboneConfig() and 'backbone' in record:
+        changes['backbone'] = map_backbone_config(db)
+    if cfg.descriptor == DescriptorConfig() and 'descriptor' in record:
+        changes['descriptor'] = map_descriptor_config(db)
+    if cfg.vdna.seq_len == VdnaConfig().seq_len and cfg.vdna.seq_len != db.seq_len:
+        changes['vdna'] = dataclasses.replace(cfg.vdna, seq_len=db.seq_len)
+    for section, value in changes.items():
+        LOG.info('%s: using the map\'s settings %s', section, value)
+    return dataclasses.replace(cfg, **changes)
+
+
+def load_calibration(cfg: Config, backbone: Backbone, stored: LiveMap | None) -> Calibration:
     """The calibration named by ``vdna.calibration``, else the one the map carries."""
     if cfg.vdna.calibration:
         return calibration_for(cfg, backbone, None)
-    if map_calibration is None:
+    if stored is None:
         raise ConfigError(
             'no calibration: set vdna.calibration to a calibration file from '
-            'vdna-pr-calibrate / vdna-pr-map (or use a map that stores its calibration)')
-    map_calibration.check_backbone(backbone)
-    return map_calibration
-
-
-def map_calibration(stored: LiveMap | None) -> Calibration | None:
-    """The calibration file a map's descriptor config names, when it names one that exists."""
-    if stored is None:
-        return None
-    path = stored.descriptor_config.get('calibration_path')
-    if isinstance(path, str) and path and Path(path).is_file():
-        return Calibration.load(path)
-    return None
+            'vdna-pr-calibrate (online mode without a map needs one)')
+    calib = map_calibration(stored.db)
+    calib.check_backbone(backbone)
+    return calib
 
 
 def build_live_method(cfg: Config, calibration: Calibration) -> Method:
@@ -90,16 +103,22 @@ class LivePipeline:
                 'node.map_path is empty and node.online is false: give a map from vdna-pr-map, '
                 'or set node.online:=true to build one while driving')
         stored = LiveMap.read(node.map_path) if node.map_path else None
+        if stored is not None:
+            cfg = self.cfg = adopt_map_settings(cfg, stored)
         self.backbone = load_backbone(cfg)
-        self.calibration = load_calibration(cfg, self.backbone, map_calibration(stored))
+        self.calibration = load_calibration(cfg, self.backbone, stored)
         self.method = build_live_method(cfg, self.calibration)
         self.encoder = FrameEncoder(self.backbone, self.calibration, self.method.local_layer)
-        expected = self.method.describe()
+        record = descriptor_config(cfg, self.backbone, self.calibration, self.method,
+                                   cfg.vdna.seq_len)
         if stored is not None:
-            stored.check(expected, cfg.vdna.seq_len, node.online)
+            expected = compat_subset(record)
+            if not node.online:
+                expected.pop('seq_len', None)  # queries may use another L than the map
+            stored.check(expected)
             self.map = stored
         else:
-            self.map = LiveMap(None, {**expected, 'seq_len': cfg.vdna.seq_len})
+            self.map = LiveMap(None, record)
         self.map.topic = node.image_topic
         self.describer = StreamingDescriber(self.encoder, self.method, cfg.vdna.seq_len,
                                             int(node.max_frame_gap * 1e9))
@@ -110,8 +129,8 @@ class LivePipeline:
 
     # -- configuration that may change while running ----------------------------------------
     def update(self, cfg: Config) -> None:
-        """Apply changed dynamic parameters."""
-        self.cfg = cfg
+        """Apply changed dynamic (``node``) parameters."""
+        self.cfg = dataclasses.replace(self.cfg, node=cfg.node)
         self.describer.window.max_gap_ns = int(cfg.node.max_frame_gap * 1e9)
 
     def warm_up(self, size: tuple[int, int] = (480, 640)) -> None:

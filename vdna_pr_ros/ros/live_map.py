@@ -48,16 +48,10 @@ class LiveMap:
         db = MapDatabase.load(path)
         return cls(db, db.descriptor_config, str(path))
 
-    def check(self, expected: dict, seq_len: int, online: bool) -> None:
+    def check(self, expected: dict) -> None:
         """Fail unless the map was built with the node's descriptor settings."""
-        if self.db is None:
-            return
-        self.db.check_compatible(expected, f'map file {self.path!r}')
-        if online and self.db.seq_len != seq_len:
-            raise ConfigError(
-                f'map file {self.path!r} holds windows of {self.db.seq_len} frames but '
-                f'vdna.seq_len is {seq_len}: online entries must have the map\'s length; set '
-                f'vdna.seq_len:={self.db.seq_len} or start without node.online')
+        if self.db is not None:
+            self.db.check_compatible(expected, f'map file {self.path!r}')
 
     # -- search -----------------------------------------------------------------------------
     def searchable(self, query_stamp_ns: int, exclude_ns: int, exclude_entries: int) -> int:

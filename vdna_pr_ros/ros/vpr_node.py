@@ -165,7 +165,7 @@ class VprNode(Node):
         self.get_logger().info(
             f'ready: {node.image_transport} images on {self._image_sub.topic_name!r}, map '
             f'{node.map_path or "(empty)"} with {len(info)} entries, method '
-            f'{self.pipeline.method.name}, L={self.cfg.vdna.seq_len}, online adding '
+            f'{self.pipeline.method.name}, L={self.pipeline.cfg.vdna.seq_len}, online adding '
             f'{"on" if self.pipeline.adding else "off"}')
 
     def _create_interfaces(self) -> None:

@@ -106,9 +106,9 @@ class Trainer:
 
     @torch.no_grad()
     def describe_ids(self, windows: WindowSet, ids: np.ndarray, neurons: torch.Tensor | None,
-                     kind: str) -> torch.Tensor:
-        """Descriptors of windows ``ids`` under the current model (bulk read when dense)."""
-        out = None
+                     kinds: tuple[str, ...]) -> dict[str, torch.Tensor]:
+        """Descriptors (one per kind) of windows ``ids``, reading whole traverses in order."""
+        out: dict[str, torch.Tensor] = {}
         wanted = np.zeros(len(windows), dtype=bool)
         wanted[ids] = True
         row = np.full(len(windows), -1, dtype=np.int64)
@@ -119,10 +119,12 @@ class Trainer:
                 if not keep.any():
                     continue
                 codes = self.encoder.encode(normalise(counts[torch.from_numpy(keep)]))
-                desc = self._describe(codes, neurons, kind)
-                if out is None:
-                    out = torch.empty((len(ids), desc.shape[1]))
-                out[torch.from_numpy(row[part[keep]])] = desc
+                where = torch.from_numpy(row[part[keep]])
+                for kind in kinds:
+                    desc = self._describe(codes, neurons, kind)
+                    if kind not in out:
+                        out[kind] = torch.empty((len(ids), desc.shape[1]))
+                    out[kind][where] = desc
         return out
 
     @torch.no_grad()
@@ -131,15 +133,17 @@ class Trainer:
         if self.val_set is None:
             return {}
         windows = self.val_set
+        gen = torch.Generator().manual_seed(self.cfg.seed)
+        neurons = self._neurons(self.cfg.val_neurons, gen)
+        descs = self.describe_ids(windows, np.arange(len(windows)), neurons, ('codes', 'head'))
+        map_ids = np.flatnonzero(windows.traverse == 0)
         result = {}
-        for kind in ('codes', 'head'):
-            desc = self.describe_ids(windows, np.arange(len(windows)), None, kind).numpy()
+        for kind, desc in descs.items():
             recalls = []
-            map_ids = np.flatnonzero(windows.traverse == 0)
             for t in range(1, len(windows.feats)):
                 q_ids = np.flatnonzero(windows.traverse == t)
                 gt = self._val_gt(windows, q_ids, map_ids)
-                dist = torch.cdist(torch.from_numpy(desc[q_ids]), torch.from_numpy(desc[map_ids]))
+                dist = torch.cdist(desc[q_ids], desc[map_ids])
                 ranked = torch.topk(dist, min(max(RECALL_NS), map_ids.size), largest=False)
                 recalls.append(recall_at_n(ranked.indices.numpy(), gt, RECALL_NS))
             for n in RECALL_NS:
@@ -176,7 +180,8 @@ class Trainer:
 
     def _mining_describe(self, gen: torch.Generator):
         neurons = self._neurons(self.cfg.mining_neurons, gen)
-        return lambda ids: self.describe_ids(self.train_set, ids, neurons, self.cfg.loss_on)
+        kind = self.cfg.loss_on
+        return lambda ids: self.describe_ids(self.train_set, ids, neurons, (kind,))[kind]
 
     def _epoch(self, epoch: int, started: float) -> tuple[float, str]:
         """One epoch; returns (mean loss, stop reason or '')."""

@@ -60,11 +60,16 @@ class WindowSet:
             rows = np.flatnonzero(self.traverse[ids] == t)
             frames = (self.start[ids[rows]][:, None] + offsets).ravel()
             order = np.argsort(frames, kind='stable')
-            data = np.empty((frames.size,) + out.shape[1:], dtype=self.feats[t].counts.dtype)
-            # sorted reads are sequential in the memory-mapped cache
-            data[order] = np.asarray(self.feats[t].counts[frames[order]])[:, nsel] \
-                if neurons is not None else np.asarray(self.feats[t].counts[frames[order]])
-            summed = torch.from_numpy(data).view(rows.size, self.seq_len, *out.shape[1:])
+            counts = self.feats[t].counts
+            # sorted reads are sequential in the memory-mapped cache; a neuron subset is
+            # gathered row by row so that only its bytes are read
+            if neurons is None:
+                data = np.asarray(counts[frames[order]])
+            else:
+                data = counts[frames[order][:, None], nsel[None, :]]
+            unsorted = np.empty_like(data)
+            unsorted[order] = data
+            summed = torch.from_numpy(unsorted).view(rows.size, self.seq_len, *out.shape[1:])
             out[torch.from_numpy(rows)] = summed.sum(dim=1, dtype=torch.int32)
         return out
 

@@ -1,0 +1,106 @@
+"""Build reference maps: source -> backbone -> sliding-window VDNA -> descriptor -> map file.
+
+A map records, in ``descriptor_config``, everything needed to compute comparable descriptors
+later (the node reads it back): the backbone config and id, the calibration (ranges included,
+so a map built with domain calibration is self-contained), the method config and L.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+import numpy as np
+import torch
+
+from vdna_pr_ros.backbones.base import Backbone
+from vdna_pr_ros.config import BackboneConfig, Config, DescriptorConfig
+from vdna_pr_ros.errors import ArtefactFormatError, DatasetError
+from vdna_pr_ros.features import TraverseFeatures
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.methods import Method, window_frame_ids
+from vdna_pr_ros.vdna.calibration import Calibration
+
+logger = logging.getLogger(__name__)
+
+#: Keys of descriptor_config that must match for two descriptors to be comparable.
+COMPAT_KEYS = ('method', 'selection', 'quantiles', 'checkpoint_id', 'backbone_id',
+               'calibration_id', 'bins', 'seq_len')
+
+
+def descriptor_config(cfg: Config, backbone: Backbone, calib: Calibration, method: Method,
+                      seq_len: int) -> dict:
+    """The map's record of how its descriptors were made (compatibility + reconstruction)."""
+    desc = method.describe()
+    return {
+        **desc,
+        'backbone_id': backbone.backbone_id,
+        'calibration_id': calib.calibration_id,
+        'bins': calib.bins,
+        'seq_len': int(seq_len),
+        'backbone': dataclasses.asdict(cfg.backbone),
+        'descriptor': dataclasses.asdict(cfg.descriptor),
+        'calibration': {'layer_names': list(calib.layer_names),
+                        'neurons_per_layer': list(calib.neurons_per_layer),
+                        'range_scale': calib.range_scale, 'n_images': calib.n_images,
+                        'source': calib.source,
+                        'lo': calib.lo.tolist(), 'hi': calib.hi.tolist()},
+    }
+
+
+def compat_subset(config: dict) -> dict:
+    """The comparable keys of a descriptor config (what a map is checked against)."""
+    return {key: config[key] for key in COMPAT_KEYS if key in config}
+
+
+def map_backbone_config(db: MapDatabase) -> BackboneConfig:
+    """The backbone config the map was built with."""
+    return BackboneConfig(**db.descriptor_config['backbone'])
+
+
+def map_descriptor_config(db: MapDatabase) -> DescriptorConfig:
+    """The descriptor (method) config the map was built with."""
+    return DescriptorConfig(**db.descriptor_config['descriptor'])
+
+
+def map_calibration(db: MapDatabase) -> Calibration:
+    """Rebuild the calibration stored in the map, verifying its id."""
+    conf = db.descriptor_config
+    try:
+        rec = conf['calibration']
+        calib = Calibration(conf['backbone_id'], tuple(rec['layer_names']),
+                            tuple(rec['neurons_per_layer']), int(conf['bins']),
+                            torch.tensor(rec['lo'], dtype=torch.float32),
+                            torch.tensor(rec['hi'], dtype=torch.float32),
+                            float(rec['range_scale']), int(rec['n_images']), rec['source'])
+    except (KeyError, TypeError) as err:
+        raise ArtefactFormatError(f'map {db.map_id} carries no usable calibration ({err}); '
+                                  'rebuild it with vdna-pr-map') from err
+    if calib.calibration_id != conf['calibration_id']:
+        raise ArtefactFormatError(f'map {db.map_id}: stored calibration does not match its id '
+                                  f'{conf["calibration_id"]}; the file is damaged')
+    return calib
+
+
+def build_map(feats: TraverseFeatures, method: Method, config: dict, seq_len: int,
+              every_n: int = 1, notes: str = '') -> MapDatabase:
+    """One map entry per ``every_n``-th window of the traverse."""
+    if len(feats) < seq_len:
+        raise DatasetError(f'{feats.meta.get("source", "the map source")} has {len(feats)} '
+                           f'frames, fewer than one window of L={seq_len}')
+    method.fit(feats)
+    desc = method.window_descriptors(feats, seq_len)
+    last = window_frame_ids(len(feats), seq_len)
+    keep = np.arange(0, len(last), max(1, every_n))
+    frames = last[keep][:, None] - np.arange(seq_len - 1, -1, -1)[None, :]
+    poses = None
+    if feats.poses is not None:
+        poses = np.full((len(keep), 7), np.nan)
+        poses[:, :3] = feats.poses[last[keep]]
+    db = MapDatabase(desc.shape[1], seq_len, config, notes=notes)
+    names = np.asarray(feats.names, dtype=object)
+    db.extend(desc[keep], feats.stamps_ns[frames], source=feats.meta.get('source', ''),
+              topic=feats.meta.get('topic', ''), frame_names=names[frames],
+              frame_indices=frames, poses=poses)
+    logger.info('map: %d entries of dim %d from %d frames', len(db), db.dim, len(feats))
+    return db
