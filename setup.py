@@ -21,7 +21,6 @@ setup(
     maintainer_email='vdna-pr-ros@example.invalid',
     description='VDNA-PR sequential visual place recognition for ROS 2 Jazzy.',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'vpr_node = vdna_pr_ros.ros.vpr_node:main',
