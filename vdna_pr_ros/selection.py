@@ -43,13 +43,12 @@ def selected_layers(spec: str, layer_names: Sequence[str]) -> list[str]:
         token = token.strip()
         if token in layer_names:
             picked.append(token)
+        elif token.lstrip('-').isdigit():
+            picked.append(layer_names[_layer_number(token, n) - 1])
         else:
-            try:
-                picked.append(layer_names[_layer_number(token, n) - 1])
-            except ConfigError:
-                raise ConfigError(
-                    f'neuron selection {spec!r}: {token!r} is neither a layer number nor a layer '
-                    f'name; use all, 12, 9:12, -1 or names from {list(layer_names)}') from None
+            raise ConfigError(
+                f'neuron selection {spec!r}: {token!r} is neither a layer number nor a layer '
+                f'name; use all, 12, 9:12, -1 or names from {list(layer_names)}')
     return [name for name in layer_names if name in picked]
 
 

@@ -17,13 +17,15 @@ import threading
 import time
 from typing import Any, Callable, Sequence
 
+import numpy as np
 import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from vdna_pr_ros.errors import SourceError
+from vdna_pr_ros.errors import DatasetError, SourceError
+from vdna_pr_ros.evaluation import gt_from_frame_tolerance, recall_at_n, RecallResult
 from vdna_pr_ros.io import bagio
 from vdna_pr_ros.io.sources import IMAGE_TYPES
 from vdna_pr_ros.ros import candidates as cand
@@ -252,3 +254,90 @@ class LiveClient:
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
         self._thread.join(timeout=5.0)
+
+
+# -- scoring a live run ---------------------------------------------------------------------
+def ranked_entries(docs: Sequence[dict], k: int) -> np.ndarray:
+    """(queries, k) entry numbers of each document's candidates, padded with -1."""
+    out = np.full((len(docs), k), -1, np.int64)
+    for row, doc in enumerate(docs):
+        entries = [c['entry'] for c in doc['candidates'][:k]]
+        out[row, :len(entries)] = entries
+    return out
+
+
+def live_recall(docs: Sequence[dict], frame_of: dict[int, int], map_frames: np.ndarray,
+                tolerance: int, ns: Sequence[int] = (1, 5, 10)) -> RecallResult:
+    """Recall@N of the live documents: query frame (by stamp) vs map entries' newest frames."""
+    docs = [d for d in docs if d['header']['stamp_ns'] in frame_of]
+    if not docs:
+        raise DatasetError('no candidates document matches a replayed stamp')
+    query_frames = np.array([frame_of[d['header']['stamp_ns']] for d in docs], np.int64)
+    gt = gt_from_frame_tolerance(query_frames, np.asarray(map_frames, np.int64), tolerance)
+    k = max(ns)
+    return recall_at_n(ranked_entries(docs, k), gt, ns=ns)
+
+
+def describe_doc(doc: dict, frame_of: dict[int, int], map_frames: np.ndarray,
+                 tolerance: int) -> str:
+    """One line per candidates document, for printing live."""
+    q = frame_of.get(doc['header']['stamp_ns'], -1)
+    if not doc['candidates']:
+        return f'query frame {q:4d}: no searchable entry yet'
+    best = doc['candidates'][0]
+    m = int(map_frames[best['entry']])
+    ok = 'correct' if abs(m - q) <= tolerance else 'WRONG'
+    flag = 'accepted' if best['accepted'] else 'rejected'
+    return (f'query frame {q:4d} -> map frame {m:4d} (entry {best["entry"]:4d}) '
+            f'd={best["distance"]:.4f} {flag:8s} {ok:7s} {doc["latency_ms"]["total"]:7.1f} ms')
+
+
+def summarise(client: LiveClient, frame_of: dict[int, int], map_frames: np.ndarray,
+              tolerance: int, took_s: float, sent: int, rate_hz: float) -> dict:
+    """Recall@N, acceptance, latency and the node's own counters of a live run."""
+    docs = list(client.docs)
+    out = {'sent': sent, 'rate_hz': rate_hz, 'replay_s': round(took_s, 2),
+           'windows': len(docs), 'invalid_documents': len(client.invalid),
+           'tolerance_frames': tolerance}
+    if not docs:
+        return out
+    rec = live_recall(docs, frame_of, map_frames, tolerance)
+    out['recall'] = rec.to_dict()
+    best = [d['candidates'][0] for d in docs if d['candidates']]
+    correct = [abs(int(map_frames[b['entry']]) - frame_of.get(d['header']['stamp_ns'], -99))
+               <= tolerance for b, d in zip(best, [d for d in docs if d['candidates']])]
+    accepted = [c for b, c in zip(best, correct) if b['accepted']]
+    out['accepted'] = len(accepted)
+    out['accepted_precision'] = float(np.mean(accepted)) if accepted else None
+    total = np.array([d['latency_ms']['total'] for d in docs])
+    out['latency_ms'] = {'p50': float(np.percentile(total, 50)),
+                         'p95': float(np.percentile(total, 95))}
+    if client.diagnostics:
+        diag = client.diagnostics[-1]
+        out['node'] = {key: diag.get(key) for key in (
+            'received', 'processed', 'dropped_frames', 'rejected_messages', 'map_size',
+            'window_resets_gap', 'window_resets_backwards')}
+    return out
+
+
+def format_summary(summary: dict) -> str:
+    """The readable end-of-run report."""
+    lines = [f'== live run: {summary.get("label", "")}',
+             f'sent {summary["sent"]} frames at {summary["rate_hz"]:g} Hz in '
+             f'{summary["replay_s"]} s; {summary["windows"]} candidate documents received']
+    if 'recall' in summary:
+        rec = summary['recall']['all_queries']
+        lines.append('live Recall@1 {:.1f}  Recall@5 {:.1f}  Recall@10 {:.1f}  (% of {} query '
+                     'windows, +-{} frames)'.format(100 * rec['1'], 100 * rec['5'],
+                                                   100 * rec['10'],
+                                                   summary['recall']['num_queries'],
+                                                   summary['tolerance_frames']))
+        prec = summary['accepted_precision']
+        lines.append(f'accepted {summary["accepted"]} best matches'
+                     + (f', {100 * prec:.1f} % of them correct' if prec is not None else ''))
+        lat = summary['latency_ms']
+        lines.append(f'latency (message in -> candidates out) p50 {lat["p50"]:.1f} ms, '
+                     f'p95 {lat["p95"]:.1f} ms')
+    if 'node' in summary:
+        lines.append('node: ' + ', '.join(f'{k} {v}' for k, v in summary['node'].items()))
+    return '\n'.join(lines)

@@ -1,0 +1,283 @@
+"""``vdna-pr-demo``: the whole pipeline live — map a traverse, replay another into the node.
+
+1. ``vdna-pr-map`` builds a map from the reference traverse (domain calibration on it);
+2. the node starts as a separate process (``lib/vdna_pr_ros/vpr_node`` when the package is
+   installed in an ament prefix, else ``python -m vdna_pr_ros.ros.vpr_node``);
+3. the query traverse is published over DDS at a controlled rate, the candidates are printed
+   as they arrive, and the Recall@N of the live run is computed against the ground truth.
+
+With the project's ``../shared`` folder the traverses are the Gardens Point day_right (map,
+raw ``Image`` .db3) and day_left (queries, ``CompressedImage`` .mcap) bags and the backbone is
+the shared MobileNetV2. Elsewhere the demo writes a synthetic two-traverse route as the same
+kinds of bags and uses DINOv2 when its weights are available, else a tiny random backbone
+whose numbers say nothing about accuracy (it is labelled as such).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+import shutil
+import signal
+import sys
+import tempfile
+import time
+
+import cv2
+import numpy as np
+
+from vdna_pr_ros.cli import map as map_cli
+from vdna_pr_ros.config import BackboneConfig
+from vdna_pr_ros.errors import BackboneError, ConfigError, VdnaPrError
+from vdna_pr_ros.io.bag_writer import write_image_bag
+
+REPO = Path(__file__).resolve().parents[2]
+MOBILENET = Path('models') / 'mobilenet_v2_1.0_224.onnx'
+DAY_RIGHT = Path('data') / 'bags' / 'gardens_point_day_right'
+DAY_LEFT = Path('data') / 'bags' / 'gardens_point_day_left'
+RANDOM_LABEL = ('TINY RANDOM BACKBONE (no shared data, no DINOv2 weights): the pipeline is '
+                'real, the recall numbers mean nothing about accuracy')
+
+
+def find_shared(explicit: str | None) -> Path | None:
+    """The shared data folder: --shared, $VDNA_PR_SHARED, or ../shared beside the project."""
+    for candidate in (explicit, os.environ.get('VDNA_PR_SHARED'), REPO.parent / 'shared',
+                      Path.cwd().parent / 'shared'):
+        if candidate and (Path(candidate) / DAY_RIGHT).is_dir() \
+                and (Path(candidate) / MOBILENET).is_file():
+            return Path(candidate)
+    if explicit:
+        raise ConfigError(f'--shared {explicit!r} has no {DAY_RIGHT} and {MOBILENET}')
+    return None
+
+
+# -- synthetic route ------------------------------------------------------------------------
+def _world(length: int, height: int, rng: np.random.Generator) -> np.ndarray:
+    """A long panorama of shapes on a smooth background: distinctive, repeatable places."""
+    coarse = rng.integers(40, 215, (4, length // 64 + 2, 3)).astype(np.uint8)
+    world = cv2.resize(coarse, (length, height), interpolation=cv2.INTER_CUBIC)
+    for _ in range(length // 12):
+        colour = tuple(int(c) for c in rng.integers(0, 256, 3))
+        x, y = int(rng.integers(0, length)), int(rng.integers(0, height))
+        size = int(rng.integers(6, height // 3))
+        if rng.random() < 0.5:
+            cv2.rectangle(world, (x, y), (x + size, y + size // 2), colour, -1)
+        else:
+            cv2.circle(world, (x, y), size // 2, colour, -1)
+    return world
+
+
+def synthetic_route(n: int = 120, width: int = 320, height: int = 180, step: int = 12,
+                    seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Two traverses of one route: frame i of both shows place i (other light, noise, offset)."""
+    rng = np.random.default_rng(seed)
+    world = _world(n * step + width + 16, height, rng)
+    first, second = [], []
+    for i in range(n):
+        x = i * step + 8
+        first.append(np.ascontiguousarray(world[:, x:x + width]))
+        dx = int(rng.integers(-3, 4))
+        view = world[:, x + dx:x + dx + width].astype(np.float32) * 0.8 + 20
+        view += rng.normal(0, 6, view.shape)
+        second.append(np.clip(view, 0, 255).astype(np.uint8))
+    return first, second
+
+
+def write_synthetic_bags(folder: Path, n: int, seed: int = 0) -> tuple[Path, Path]:
+    """Write the route as a raw-Image .db3 map bag and a CompressedImage .mcap query bag."""
+    first, second = synthetic_route(n, seed=seed)
+    t0, period = 1_600_000_000 * 10**9, 250_000_000
+    poses = [(t0 + i * period, (float(i), 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)) for i in range(n)]
+    map_bag, query_bag = folder / 'synthetic_map', folder / 'synthetic_query'
+    write_image_bag(map_bag, ((t0 + i * period, f) for i, f in enumerate(first)),
+                    storage='sqlite3', poses=poses, overwrite=True)
+    write_image_bag(query_bag, ((t0 + i * period, f) for i, f in enumerate(second)),
+                    compressed=True, storage='mcap', poses=poses, overwrite=True)
+    return map_bag, query_bag
+
+
+def pick_synthetic_backbone(dinov2: str | None) -> tuple[str, str]:
+    """``(backbone spec, label)``: DINOv2 when its weights load, else the tiny random CNN."""
+    from vdna_pr_ros.backbones import build_backbone
+    for weights in [w for w in (dinov2, os.environ.get('VDNA_PR_DINOV2'),
+                                'facebook/dinov2-base') if w]:
+        try:
+            build_backbone(BackboneConfig(kind='dinov2', weights=weights))
+        except (BackboneError, ConfigError, OSError) as err:
+            print(f'DINOv2 weights {weights!r} not usable here ({err})', file=sys.stderr)
+            continue
+        return f'dinov2:{weights}', f'DINOv2 ViT-B/14 ({weights})'
+    return 'tiny-random', RANDOM_LABEL
+
+
+# -- the run --------------------------------------------------------------------------------
+def node_executable() -> str | None:
+    """``<prefix>/lib/vdna_pr_ros/vpr_node`` when the package is installed in an ament prefix."""
+    try:
+        from ament_index_python.packages import get_package_prefix, PackageNotFoundError
+    except ImportError:
+        return None
+    try:
+        exe = Path(get_package_prefix('vdna_pr_ros')) / 'lib' / 'vdna_pr_ros' / 'vpr_node'
+    except (PackageNotFoundError, ValueError, OSError):  # OSError: no AMENT_PREFIX_PATH
+        return None
+    return str(exe) if exe.is_file() and os.access(exe, os.X_OK) else None
+
+
+def build_map(map_bag: Path, backbone: str, out: Path, seq_len: int, method: str,
+              pose_topic: str | None = None) -> None:
+    """Run ``vdna-pr-map`` (in this process) on the reference traverse."""
+    argv = ['--map-source', str(map_bag), '--backbone', backbone, '--seq-len', str(seq_len),
+            '--method', method, '--out', str(out)]
+    if pose_topic:
+        argv += ['--map-pose-topic', pose_topic]
+    print(f'$ vdna-pr-map {" ".join(argv)}', flush=True)
+    if map_cli.main(argv) != 0:
+        raise VdnaPrError('vdna-pr-map failed (see above)')
+
+
+def auto_accept_distance(db) -> float:
+    """A threshold from the map itself: 5th percentile of distances between distant places."""
+    desc = np.asarray(db.descriptors, np.float64)
+    sample = desc[np.linspace(0, len(desc) - 1, min(len(desc), 300)).astype(int)]
+    frames = np.asarray(db.frame_indices)[:, -1]
+    frames = frames[np.linspace(0, len(desc) - 1, min(len(desc), 300)).astype(int)]
+    d = np.sqrt(np.maximum(((sample[:, None] - sample[None]) ** 2).sum(-1), 0))
+    far = np.abs(frames[:, None] - frames[None]) > 10
+    return float(np.percentile(d[far], 5)) if far.any() else float(np.median(d))
+
+
+def parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    p = argparse.ArgumentParser(prog='vdna-pr-demo', description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--shared', help='the project\'s shared folder (default: ../shared)')
+    p.add_argument('--synthetic', action='store_true', help='use the synthetic route even '
+                   'when the shared data is there')
+    p.add_argument('--frames', type=int, default=120, help='synthetic route length')
+    p.add_argument('--backbone', help='backbone spec (default: MobileNetV2 with shared data, '
+                   'else DINOv2 if available, else tiny-random)')
+    p.add_argument('--dinov2', help='DINOv2 weights (HF folder, hub id in the cache, or .pth)')
+    p.add_argument('--method', default='vdna-quantile', help='descriptor method')
+    p.add_argument('--seq-len', type=int, default=5, help='frames per window L')
+    p.add_argument('--rate', type=float, help='replay rate in Hz (default: 4 = the bags\' '
+                   'own rate; 8 for the tiny backbone; 1 for DINOv2)')
+    p.add_argument('--top-k', type=int, default=10, help='candidates per query')
+    p.add_argument('--tolerance', type=int, default=2, help='ground truth: +-frames')
+    p.add_argument('--accept-distance', type=float,
+                   help='node.accept_distance (default: from the map\'s own distances)')
+    p.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', 42)),
+                   help='ROS_DOMAIN_ID for the node and the replay (default $ROS_DOMAIN_ID/42)')
+    p.add_argument('--workdir', help='keep the map, bags and logs here (default: temporary)')
+    p.add_argument('--json', help='write the live run\'s summary to this JSON file')
+    p.add_argument('--quiet', action='store_true', help='do not print every candidate')
+    return p
+
+
+def prepare(args: argparse.Namespace, work: Path) -> dict:
+    """Choose data and backbone; return the run's plan."""
+    shared = None if args.synthetic else find_shared(args.shared)
+    if shared is not None:
+        backbone = args.backbone or f'onnx:{shared / MOBILENET}'
+        return {'map_bag': shared / DAY_RIGHT, 'query_bag': shared / DAY_LEFT,
+                'backbone': backbone, 'rate': args.rate or 4.0,
+                'label': f'Gardens Point day_right (map) vs day_left (queries), {backbone}'}
+    print(f'no shared data: writing a synthetic {args.frames}-frame two-traverse route as bags',
+          flush=True)
+    map_bag, query_bag = write_synthetic_bags(work, args.frames)
+    backbone, label = (args.backbone, args.backbone) if args.backbone else \
+        pick_synthetic_backbone(args.dinov2)
+    default_rate = 8.0 if backbone == 'tiny-random' else 1.0
+    return {'map_bag': map_bag, 'query_bag': query_bag, 'backbone': backbone,
+            'rate': args.rate or default_rate, 'label': f'synthetic route, {label}',
+            'pose_topic': '/odom'}
+
+
+def command(args: argparse.Namespace, work: Path) -> int:
+    """Map, start the node, replay, report."""
+    from vdna_pr_ros.maps.map_db import MapDatabase
+    from vdna_pr_ros.ros import replay
+    plan = prepare(args, work)
+    print(f'== {plan["label"]}', flush=True)
+    map_path = work / 'map.pt'
+    build_map(plan['map_bag'], plan['backbone'], map_path, args.seq_len, args.method,
+              plan.get('pose_topic'))
+    db = MapDatabase.load(map_path)
+    accept = args.accept_distance if args.accept_distance is not None \
+        else auto_accept_distance(db)
+    queries = replay.read_bag_images(plan['query_bag'])
+    overrides = {'node.map_path': str(map_path), 'node.image_topic': queries.topic,
+                 'node.image_transport': queries.transport, 'node.qos': 'reliable',
+                 'node.top_k': args.top_k, 'node.accept_distance': accept}
+    exe = node_executable()
+    cmd = replay.node_command(REPO / 'config' / 'vpr_node.yaml'
+                              if (REPO / 'config' / 'vpr_node.yaml').is_file() else None,
+                              overrides, exe)
+    print(f'$ {" ".join(cmd)}', flush=True)
+    log_path = work / 'vpr_node.log'
+    proc = replay.start_node(cmd, args.domain_id, log_path)
+    for key, value in replay.LOCAL_DDS.items():
+        os.environ.setdefault(key, value)
+    client = replay.LiveClient(queries.topic, queries.transport, domain_id=args.domain_id,
+                               name='vdna_pr_demo')
+    try:
+        return _run_live(args, plan, db, queries, client, proc, log_path, accept)
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(30)
+            except Exception:  # noqa: BLE001 - never leave the node behind
+                proc.kill()
+        client.close()
+
+
+def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
+    from vdna_pr_ros.ros import replay
+    frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    map_frames = np.asarray(db.frame_indices)[:, -1]
+    print(f'waiting for the node (log: {log_path}) ...', flush=True)
+    client.wait_for_node(proc, timeout=300)
+    if not args.quiet:
+        client.on_candidates = lambda doc: print(
+            replay.describe_doc(doc, frame_of, map_frames, args.tolerance), flush=True)
+    print(f'replaying {len(queries.messages)} {queries.msgtype} messages from '
+          f'{plan["query_bag"]} at {plan["rate"]:g} Hz (accept_distance {accept:.4g}) ...',
+          flush=True)
+    took = client.play(queries.messages, plan['rate'])
+    client.wait_quiet(3.0, timeout=60)
+    time.sleep(1.5)  # one more /diagnostics message
+    summary = replay.summarise(client, frame_of, map_frames, args.tolerance, took,
+                               len(queries.messages), plan['rate'])
+    summary['label'] = plan['label']
+    summary['backbone'] = plan['backbone']
+    print(replay.format_summary(summary), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=2))
+        print(f'wrote {args.json}')
+    if proc.poll() is not None:
+        print(f'the node exited early with code {proc.returncode}; see {log_path}',
+              file=sys.stderr)
+        return 1
+    return 0 if summary['windows'] else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point."""
+    from vdna_pr_ros.cli.common import run
+    args = parser().parse_args(argv)
+    if args.workdir:
+        work = Path(args.workdir)
+        work.mkdir(parents=True, exist_ok=True)
+        return run(lambda: command(args, work))
+    work = Path(tempfile.mkdtemp(prefix='vdna-pr-demo-'))
+    try:
+        return run(lambda: command(args, work))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == '__main__':
+    sys.exit(main())
