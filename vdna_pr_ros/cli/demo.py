@@ -192,7 +192,7 @@ def prepare(args: argparse.Namespace, work: Path) -> dict:
     default_rate = 8.0 if backbone == 'tiny-random' else 1.0
     return {'map_bag': map_bag, 'query_bag': query_bag, 'backbone': backbone,
             'rate': args.rate or default_rate, 'label': f'synthetic route, {label}',
-            'pose_topic': '/odom'}
+            'pose_topic': None}
 
 
 def command(args: argparse.Namespace, work: Path) -> int:
