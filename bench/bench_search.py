@@ -12,6 +12,9 @@ exceed ``--max-f32-gib`` store them as float16 (``storage='float16'``: 100k x 36
 7.4 GB instead of 14.7 GB); the flat baseline is then an exhaustive float16 scan of the same
 store and the exact ground truth is computed on the float16-rounded vectors.
 
+Threads: ``--threads`` (default 2) sets faiss' OpenMP and OpenBLAS pools, and
+``OMP_WAIT_POLICY=PASSIVE`` is set unless already given.
+
 Example: ``.venv/bin/python bench/bench_search.py --sizes 10000 --dims 3072``.
 """
 
@@ -24,9 +27,21 @@ from pathlib import Path
 import sys
 import time
 
-# Idle OpenMP threads must sleep, not spin: on a shared CPU a spinning worker turns a 0.5 ms
-# single-query search into 5-10 ms. Set before faiss (and its OpenMP runtime) loads.
+
+def _early_threads(argv: list[str]) -> str:
+    """Return the --threads value (default 2) before argparse runs."""
+    for i, arg in enumerate(argv):
+        if arg.startswith('--threads='):
+            return arg.split('=', 1)[1]
+        if arg == '--threads' and i + 1 < len(argv):
+            return argv[i + 1]
+    return '2'
+
+
+# Thread pools must be sized, and idle OpenMP threads must sleep rather than spin, before numpy
+# and faiss load: on a shared CPU spinning workers turn a 0.5 ms search into 5-10 ms.
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
+os.environ.setdefault('OPENBLAS_NUM_THREADS', _early_threads(sys.argv))
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

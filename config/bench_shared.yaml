@@ -15,6 +15,13 @@ backbone:
 vdna:
   bins: 500
   seq_len: 5
+# Used only to train SeqVLAD_frozen (when its checkpoint is missing): the project's mining
+# schedule, shortened to fit a CPU (about 15 minutes on 2 cores).
+train:
+  epochs: 3
+  triplets_per_epoch: 1000
+  cache_negatives: 2000
+  max_minutes: 25
 datasets:
   - name: Gardens Point
     map: '{shared}/data/gardens_point/day_right'

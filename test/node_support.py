@@ -24,7 +24,7 @@ PERIOD = 250_000_000
 
 
 def new_domain() -> int:
-    """A ROS_DOMAIN_ID no other test of this run (or a parallel run) is likely to use."""
+    """Return a ROS_DOMAIN_ID that no other test of this run is likely to use."""
     return 1 + (os.getpid() * 7 + next(_DOMAINS)) % 100
 
 
@@ -87,7 +87,7 @@ class RunningNode:
             raise
 
     def log(self) -> str:
-        """What the node printed so far."""
+        """Return what the node printed so far."""
         return self.log_path.read_text(errors='replace')
 
     def interrupt(self, timeout: float = 60.0) -> int:

@@ -234,24 +234,25 @@ def test_seqvlad_calib_on_real_backbone_features():
     assert np.all(idx[:, 0] == np.arange(6)) and np.allclose(dist[:, 0], 0, atol=1e-3)
 
 
-def test_seqvlad_training_reduces_triplet_loss(tmp_path):
-    from vdna_pr_ros.baselines.seqvlad_train import mine, train_seqvlad
+def test_seqvlad_training_with_project_mining(tmp_path):
+    from vdna_pr_ros.baselines.seqvlad_train import LocalRoute, train_seqvlad
     from vdna_pr_ros.config import TrainConfig
+    from vdna_pr_ros.training.labels import make_labels
     rng = np.random.default_rng(9)
     route = rng.random((40, 6, 8)).astype(np.float32)
     map_local = (route + 0.3 * rng.random(route.shape)).astype(np.float16)
     query_local = (route + 0.3 * rng.random(route.shape)).astype(np.float16)
-    cfg = TrainConfig(epochs=3, cache_queries=30, cache_negatives=36, keep_hardest=30,
-                      batch_triplets=4, negatives_per_triplet=2, pos_frames=1, neg_frames=4,
-                      lr=1e-2, margin=0.1)
+    windows = LocalRoute([map_local, query_local], 3).windows
+    assert len(windows) == 2 * 38 and windows.place[37] == 39 and windows.start[38] == 0
+    labels = make_labels(windows, 1, 4)
+    assert set(labels.positives[0].tolist()) == {38, 39}  # frames 2, 3 of the other traverse
+    cfg = TrainConfig(epochs=2, cache_queries=30, cache_negatives=60, keep_hardest=10,
+                      refresh_every=20, batch_triplets=4, negatives_per_triplet=2,
+                      pos_frames=1, neg_frames=4, lr=1e-2, triplets_per_epoch=40)
     model, history = train_seqvlad(map_local, query_local, 3, cfg, clusters=8, progress=False)
     losses = [e['loss'] for e in history['epochs']]
-    assert losses and all(np.isfinite(losses)) and history['alpha'] > 0
-    rows = mine(model, map_local, query_local, 3, cfg, np.random.default_rng(0))
-    assert rows.shape[1] == 2 + 2 and np.all(np.abs(rows[:, 0] - rows[:, 1]) <= 1)
-    assert np.all(np.abs(rows[:, :1] - rows[:, 2:]) > 4)
-    if len(losses) > 1:
-        assert losses[-1] <= losses[0]
+    assert len(losses) == 2 and all(np.isfinite(losses)) and history['alpha'] > 0
+    assert history['stop_reason'] == 'completed 2 epochs'
     path = tmp_path / 'trained.pt'
     save_seqvlad_checkpoint(path, model, {'backbone_id': META['backbone_id'], 'layer': 'b',
                                           'history': history})

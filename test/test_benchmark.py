@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from conftest import require_shared
 import pytest
 import yaml
 
-from conftest import require_shared
 from vdna_pr_ros.benchmark import run_benchmark
 from vdna_pr_ros.benchmark_report import write_outputs
 from vdna_pr_ros.benchmark_spec import bench_from_dict, load_bench

@@ -27,15 +27,16 @@ def structured(n_places: int, per_place: int = 10, n_queries: int = 200, seed: i
                           + 0.3 * rng.standard_normal((n_places * per_place, DIM),
                                                       dtype=np.float32))
     src = rng.choice(len(entries), size=n_queries, replace=False)
-    queries = _unit_codes(entries[src] + 0.3 * rng.standard_normal((n_queries, DIM),
-                                                                  dtype=np.float32))
+    noise = rng.standard_normal((n_queries, DIM), dtype=np.float32)
+    queries = _unit_codes(entries[src] + 0.3 * noise)
     return entries, queries, src
 
 
 def brute_force(entries: np.ndarray, queries: np.ndarray, k: int,
                 ) -> tuple[np.ndarray, np.ndarray]:
     """Exact k nearest neighbours in float64 numpy."""
-    d = np.sqrt(((queries[:, None, :].astype(np.float64) - entries[None]) ** 2).sum(-1))
+    q, e = queries.astype(np.float64), entries.astype(np.float64)
+    d = np.sqrt(np.maximum((q ** 2).sum(1)[:, None] + (e ** 2).sum(1)[None] - 2 * q @ e.T, 0))
     idx = np.argsort(d, axis=1, kind='stable')[:, :k]
     return np.take_along_axis(d, idx, 1), idx
 
@@ -47,6 +48,7 @@ def data() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_flat_matches_numpy_brute_force(data):
+    """Exact search equals a float64 numpy brute force, distances not squared."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='flat')
     index.add(entries)
@@ -59,6 +61,7 @@ def test_flat_matches_numpy_brute_force(data):
 
 
 def test_approx_agrees_with_exact_and_adds_incrementally(data):
+    """Approximate top-1 agrees with exact on >= 99% of queries; numbering survives training."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='approx', train_size=1000, reduce_dim=64)
     for chunk in np.array_split(entries, 5):  # trains during the second add
@@ -78,6 +81,7 @@ def test_approx_agrees_with_exact_and_adds_incrementally(data):
 
 
 def test_auto_switches_at_threshold_and_float16_storage(data):
+    """'auto' stays exact below its threshold; float16 storage still re-ranks exactly."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='auto', auto_threshold=2000, storage='float16')
     index.add(entries[:1999])
@@ -94,6 +98,7 @@ def test_auto_switches_at_threshold_and_float16_storage(data):
 
 @pytest.mark.parametrize('kind', ['flat', 'approx'])
 def test_max_entry_restricts_results(data, kind):
+    """Only entries below max_entry come back, padded with -1 / inf when too few."""
     entries, queries, src = data
     index = SearchIndex(DIM, kind=kind, train_size=1000, reduce_dim=64)
     index.add(entries)
@@ -115,6 +120,7 @@ def test_max_entry_restricts_results(data, kind):
 
 
 def test_k_larger_than_index_is_padded():
+    """Asking for more neighbours than entries pads with -1 and inf."""
     entries, queries, _ = structured(2, per_place=2, n_queries=3)
     index = SearchIndex(DIM)
     index.add(entries)
@@ -124,6 +130,7 @@ def test_k_larger_than_index_is_padded():
 
 
 def test_explicit_training_on_a_sample(data):
+    """train(sample) switches to the approximate index before any add."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='approx', reduce_dim=64)
     index.train(entries[::3])
@@ -136,6 +143,7 @@ def test_explicit_training_on_a_sample(data):
 
 
 def test_retrain_growth_refits_on_the_grown_map(data):
+    """retrain_growth=2 refits whenever the index doubled, keeping agreement."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='approx', train_size=500, reduce_dim=64, retrain_growth=2)
     for chunk in np.array_split(entries, 6):
@@ -146,6 +154,7 @@ def test_retrain_growth_refits_on_the_grown_map(data):
 
 
 def test_pca_is_deterministic_and_orthonormal(data):
+    """Two PCA fits on the same sample are identical and orthonormal."""
     entries = data[0][:500]
     mean1, comps1 = fit_pca(entries, 16)
     mean2, comps2 = fit_pca(entries, 16)
@@ -155,6 +164,7 @@ def test_pca_is_deterministic_and_orthonormal(data):
 
 
 def test_errors_are_clear():
+    """Empty, mismatched, non-finite and invalid inputs raise package errors."""
     index = SearchIndex(DIM)
     with pytest.raises(DatasetError, match='empty index'):
         index.search(np.zeros((1, DIM), np.float32), 1)

@@ -1,4 +1,4 @@
-"""Bad input over real DDS: the node stays up, counts and logs (rate-limited), memory stays flat."""
+"""Bad input over real DDS: the node stays up, counts and logs it (rate-limited), memory flat."""
 
 from __future__ import annotations
 

@@ -211,10 +211,6 @@ class MethodPool:
             raise found
         return found
 
-    def methods(self) -> list[Method]:
-        """Every method built without error."""
-        return [m for m in self._methods.values() if isinstance(m, Method)]
-
 
 def _na(err: Exception) -> Cell:
     LOG.warning('not applicable: %s', err)

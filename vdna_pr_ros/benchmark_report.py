@@ -165,7 +165,7 @@ def results_json(spec: BenchSpec, results: dict, command: str = '') -> dict:
 def plot_layers(path: Path, results: dict) -> Path | None:
     """R@1 per single layer, one line per dataset and method (None when no layer study)."""
     series = [(ds, m, cells) for ds, rows in results['layer_study'].items()
-              for m, cells in rows.items()]
+              for m, cells in rows.items() if any(c.status == 'ok' for c in cells)]
     if not series:
         return None
     names = results.get('layer_names', [])

@@ -98,7 +98,7 @@ class StreamingWindow:
         return [] if self._counts is None else self._counts.stamps()
 
     def batch(self) -> WindowBatch:
-        """The window as a one-window :class:`WindowBatch` (frames oldest first)."""
+        """Return the window as a one-window :class:`WindowBatch` (frames oldest first)."""
         if not self.full:
             raise ValueError(f'the window holds {len(self)} of {self.seq_len} frames')
         local = None

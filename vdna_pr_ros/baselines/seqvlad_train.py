@@ -1,21 +1,22 @@
-"""Training of the ``seqvlad-frozen`` NetVLAD head: triplets with hard-negative mining.
+"""Training of the ``seqvlad-frozen`` NetVLAD head with the project's mining.
 
-The project's trainer (:mod:`vdna_pr_ros.training`) trains the VDNA-PR encoder on window
-histograms; this NetVLAD head works on local features instead, so it has this small loop with
-the same recipe and the same :class:`~vdna_pr_ros.config.TrainConfig` fields: a cache of
-``cache_queries`` query windows and up to ``cache_negatives`` map windows is described with the
-current model every epoch; each query's positive is its nearest map window within
-``pos_frames`` frames, its negatives the ``negatives_per_triplet`` nearest beyond
-``neg_frames``; the ``keep_hardest`` queries with the largest triplet loss are trained on, in
-batches of ``batch_triplets``, with a margin triplet loss on L2 distances of unit descriptors.
+The project's :class:`~vdna_pr_ros.training.trainer.Trainer` is built around the VDNA-PR
+encoder (it reads window histograms and owns E and W), so it cannot host this model; this
+module reuses its model-agnostic pieces instead: :class:`~vdna_pr_ros.training.windows.WindowSet`
+numbering, :func:`~vdna_pr_ros.training.labels.make_labels` (positives within ``pos_frames``,
+negatives beyond ``neg_frames``, across traverses) and
+:class:`~vdna_pr_ros.training.mining.MiningCache` (the paper's cache schedule), with the same
+:class:`~vdna_pr_ros.config.TrainConfig` fields and the same margin triplet loss on L2 distances
+of the unit descriptors. There is no per-epoch validation: the last epoch is saved.
 
-Map frame i and query frame i of the two training traverses show the same place.
+Frame i of every training traverse shows the same place.
 """
 
 from __future__ import annotations
 
 import logging
 from pathlib import Path
+import time
 from typing import Iterable
 
 import numpy as np
@@ -29,6 +30,9 @@ from vdna_pr_ros.baselines.vlad import (
 from vdna_pr_ros.config import Config, TrainConfig
 from vdna_pr_ros.errors import DatasetError, TrainingError
 from vdna_pr_ros.io.sources import open_source
+from vdna_pr_ros.training.labels import make_labels
+from vdna_pr_ros.training.mining import MiningCache
+from vdna_pr_ros.training.windows import WindowSet
 
 LOG = logging.getLogger(__name__)
 #: Windows described at once while mining (bounds memory to chunk x L x P x C floats).
@@ -68,39 +72,91 @@ def describe(model: NetVlad, local: np.ndarray, starts: np.ndarray, seq_len: int
                           for i in range(0, len(starts), DESCRIBE_CHUNK)])
 
 
-def mine(model: NetVlad, map_local: np.ndarray, query_local: np.ndarray, seq_len: int,
-         cfg: TrainConfig, rng: np.random.Generator) -> np.ndarray:
-    """(keep, 2 + n_neg) rows of [query start, positive start, negative starts...]."""
-    n_win = min(len(map_local), len(query_local)) - seq_len + 1
-    queries = np.sort(rng.choice(n_win, min(cfg.cache_queries, n_win), replace=False))
-    pool = np.sort(rng.choice(n_win, min(cfg.cache_negatives, n_win), replace=False))
-    q_desc = describe(model, query_local, queries, seq_len).float()
-    m_desc = describe(model, map_local, pool, seq_len).float()
-    dist = (2 - 2 * q_desc @ m_desc.T).clamp_min(0).sqrt()  # unit descriptors
-    gap = np.abs(queries[:, None] - pool[None, :])
-    pos_d = torch.where(torch.from_numpy(gap <= cfg.pos_frames), dist, torch.inf)
-    neg_d = torch.where(torch.from_numpy(gap > cfg.neg_frames), dist, torch.inf)
-    n_neg = cfg.negatives_per_triplet
-    best_pos, pos_i = pos_d.min(dim=1)
-    neg_v, neg_i = torch.topk(neg_d, n_neg, dim=1, largest=False)
-    loss = (cfg.margin + best_pos[:, None] - neg_v).clamp_min(0).sum(dim=1)
-    valid = torch.isfinite(best_pos) & torch.isfinite(neg_v).all(dim=1)
-    loss = torch.where(valid, loss, -1.0)
-    keep = torch.argsort(loss, descending=True)[:cfg.keep_hardest]
-    keep = keep[loss[keep] > 0]
-    rows = np.concatenate([queries[keep.numpy(), None], pool[pos_i[keep].numpy(), None],
-                           pool[neg_i[keep].numpy()]], axis=1)
-    return rows
+def route_windows(lengths: list[int], seq_len: int) -> WindowSet:
+    """Windows of frame-aligned traverses (place = last frame index); no histograms."""
+    traverse, start = [], []
+    for t, n in enumerate(lengths):
+        if n < seq_len:
+            raise DatasetError(f'training traverse {t} has {n} frames, fewer than one window '
+                               f'of {seq_len}')
+        traverse.append(np.full(n - seq_len + 1, t, dtype=np.int64))
+        start.append(np.arange(n - seq_len + 1, dtype=np.int64))
+    start = np.concatenate(start)
+    # feats stays empty: the labels and the mining only use traverse, start and place
+    return WindowSet([], seq_len, np.concatenate(traverse), start,
+                     (start + seq_len - 1).astype(np.float64))
 
 
-def triplet_loss(model: NetVlad, map_local: np.ndarray, query_local: np.ndarray,
-                 rows: np.ndarray, seq_len: int, margin: float) -> torch.Tensor:
-    """Mean margin triplet loss of a batch of mined rows."""
-    anchor = describe(model, query_local, rows[:, 0], seq_len, grad=True)
-    others = describe(model, map_local, rows[:, 1:].ravel(), seq_len, grad=True)
-    others = others.view(rows.shape[0], rows.shape[1] - 1, -1)
-    d = (anchor[:, None] - others).norm(dim=-1)
-    return (margin + d[:, :1] - d[:, 1:]).clamp_min(0).mean()
+class LocalRoute:
+    """Local features of the training traverses, described by window id."""
+
+    def __init__(self, locals_: list[np.ndarray], seq_len: int) -> None:
+        """Number the windows of every traverse."""
+        self.locals = locals_
+        self.seq_len = seq_len
+        self.windows = route_windows([len(x) for x in locals_], seq_len)
+
+    def describe(self, model: NetVlad, ids: np.ndarray, grad: bool = False) -> torch.Tensor:
+        """(len(ids), K * C) float32 descriptors of global window ids."""
+        ids = np.asarray(ids, dtype=np.int64)
+        out = None
+        for t in np.unique(self.windows.traverse[ids]):
+            rows = np.flatnonzero(self.windows.traverse[ids] == t)
+            desc = describe(model, self.locals[t], self.windows.start[ids[rows]], self.seq_len,
+                            grad).float()
+            if out is None:
+                out = desc.new_empty((ids.size, desc.shape[1]))
+            out[torch.from_numpy(rows)] = desc
+        return out
+
+
+def _step(model: NetVlad, route: LocalRoute, opt: torch.optim.Optimizer, ids: np.ndarray,
+          margin: float) -> np.ndarray:
+    """One triplet batch (rows: query, positive, negatives...); per-triplet losses."""
+    desc = route.describe(model, ids.ravel(), grad=True).view(*ids.shape, -1)
+    d_pos = torch.linalg.vector_norm(desc[:, 0] - desc[:, 1], dim=-1)
+    d_neg = torch.linalg.vector_norm(desc[:, :1] - desc[:, 2:], dim=-1)
+    per = torch.relu(d_pos[:, None] - d_neg + margin).mean(dim=1)
+    loss = per.mean()
+    if not torch.isfinite(loss):
+        raise TrainingError(f'seqvlad-frozen: the loss became {loss.item()!r}; lower train.lr')
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return per.detach().numpy().astype(np.float64)
+
+
+def _epoch(model, route, labels, opt, cfg: TrainConfig, epoch: int, kept,
+           started: float, progress: bool):
+    """Mine and train one epoch; return (mean loss, hardest triplets kept, stop reason)."""
+    cache = MiningCache(labels, cfg, np.random.default_rng([cfg.seed, epoch]))
+    if kept is not None:
+        cache.triplets = kept
+    total = cfg.triplets_per_epoch or labels.queries.size
+    done, losses, reason = 0, [], ''
+    bar = tqdm(total=total, desc=f'seqvlad epoch {epoch}', unit='triplet', leave=False,
+               disable=not progress)
+    while done < total and not reason:
+        model.eval()
+        cache.refresh(lambda ids: route.describe(model, ids))
+        model.train()
+        for index in cache.batches(cfg.batch_triplets):
+            index = index[:total - done]
+            trip = cache.triplets.take(index)
+            ids = np.concatenate([trip.query[:, None], trip.positive[:, None],
+                                  trip.negatives], axis=1)
+            per = _step(model, route, opt, ids, cfg.margin)
+            cache.record(index, per)
+            losses.append(per)
+            done += len(index)
+            bar.update(len(index))
+            if cfg.max_minutes and time.monotonic() - started > cfg.max_minutes * 60:
+                reason = f'time budget of {cfg.max_minutes:g} min reached in epoch {epoch}'
+            if done >= total or reason:
+                break
+    bar.close()
+    mean = float(np.concatenate(losses).mean()) if losses else float('nan')
+    return mean, MiningCache._hardest(cache.triplets, cfg.keep_hardest), reason
 
 
 def train_seqvlad(map_local: np.ndarray, query_local: np.ndarray, seq_len: int,
@@ -108,36 +164,24 @@ def train_seqvlad(map_local: np.ndarray, query_local: np.ndarray, seq_len: int,
                   progress: bool = True) -> tuple[NetVlad, dict]:
     """Initialise NetVLAD from k-means on the map, then train it; return (model, history)."""
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    route = LocalRoute([map_local, query_local], seq_len)
+    labels = make_labels(route.windows, cfg.pos_frames, cfg.neg_frames)
     centres = fit_centres(map_local, clusters, seed=cfg.seed + 1)
     model = NetVlad(clusters, map_local.shape[1])
     alpha = model.init_from(centres, torch.from_numpy(sample_local(map_local, 20000)))
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    history = {'alpha': alpha, 'epochs': []}
-    for epoch in range(cfg.epochs):
-        rows = mine(model.eval(), map_local, query_local, seq_len, cfg, rng)
-        if rows.shape[0] == 0:
-            LOG.info('epoch %d: no violating triplet left; stopping', epoch)
+    history = {'alpha': alpha, 'labels': labels.summary(), 'epochs': [], 'stop_reason': ''}
+    kept, started = None, time.monotonic()
+    for epoch in range(1, cfg.epochs + 1):
+        loss, kept, reason = _epoch(model, route, labels, opt, cfg, epoch, kept, started,
+                                    progress)
+        history['epochs'].append({'epoch': epoch, 'loss': loss,
+                                  'seconds': round(time.monotonic() - started, 1)})
+        LOG.info('seqvlad epoch %d: mean triplet loss %.4f', epoch, loss)
+        if reason:
+            history['stop_reason'] = reason
             break
-        model.train()
-        losses = []
-        order = rng.permutation(rows.shape[0])
-        batches = range(0, order.size, cfg.batch_triplets)
-        for i in tqdm(batches, desc=f'seqvlad epoch {epoch + 1}', disable=not progress,
-                      leave=False):
-            loss = triplet_loss(model, map_local, query_local,
-                                rows[order[i:i + cfg.batch_triplets]], seq_len, cfg.margin)
-            if not torch.isfinite(loss):
-                raise TrainingError(f'seqvlad-frozen: loss became {loss.item()!r} in epoch '
-                                    f'{epoch + 1}; lower train.lr (now {cfg.lr!r})')
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
-        history['epochs'].append({'mined': int(rows.shape[0]),
-                                  'loss': float(np.mean(losses))})
-        LOG.info('seqvlad epoch %d: %d hard triplets, mean loss %.4f', epoch + 1,
-                 rows.shape[0], np.mean(losses))
+    history['stop_reason'] = history['stop_reason'] or f'completed {cfg.epochs} epochs'
     return model.eval(), history
 
 

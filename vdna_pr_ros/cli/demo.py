@@ -42,7 +42,7 @@ RANDOM_LABEL = ('TINY RANDOM BACKBONE (no shared data, no DINOv2 weights): the p
 
 
 def find_shared(explicit: str | None) -> Path | None:
-    """The shared data folder: --shared, $VDNA_PR_SHARED, or ../shared beside the project."""
+    """Find the shared data folder: --shared, $VDNA_PR_SHARED, or ../shared."""
     for candidate in (explicit, os.environ.get('VDNA_PR_SHARED'), REPO.parent / 'shared',
                       Path.cwd().parent / 'shared'):
         if candidate and (Path(candidate) / DAY_RIGHT).is_dir() \
@@ -55,7 +55,7 @@ def find_shared(explicit: str | None) -> Path | None:
 
 # -- synthetic route ------------------------------------------------------------------------
 def _world(length: int, height: int, rng: np.random.Generator) -> np.ndarray:
-    """A long panorama of shapes on a smooth background: distinctive, repeatable places."""
+    """Paint a long panorama of shapes on a smooth background: distinct, repeatable places."""
     coarse = rng.integers(40, 215, (4, length // 64 + 2, 3)).astype(np.uint8)
     world = cv2.resize(coarse, (length, height), interpolation=cv2.INTER_CUBIC)
     for _ in range(length // 12):
@@ -139,7 +139,7 @@ def build_map(map_bag: Path, backbone: str, out: Path, seq_len: int, method: str
 
 
 def auto_accept_distance(db) -> float:
-    """A threshold from the map itself: 5th percentile of distances between distant places."""
+    """Pick a threshold from the map: 5th percentile of distances between distant places."""
     desc = np.asarray(db.descriptors, np.float64)
     sample = desc[np.linspace(0, len(desc) - 1, min(len(desc), 300)).astype(int)]
     frames = np.asarray(db.frame_indices)[:, -1]
@@ -153,7 +153,7 @@ def parser() -> argparse.ArgumentParser:
     """Command-line options."""
     p = argparse.ArgumentParser(prog='vdna-pr-demo', description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--shared', help='the project\'s shared folder (default: ../shared)')
+    p.add_argument('--shared', help="the project's shared folder (default: ../shared)")
     p.add_argument('--synthetic', action='store_true', help='use the synthetic route even '
                    'when the shared data is there')
     p.add_argument('--frames', type=int, default=120, help='synthetic route length')
@@ -162,16 +162,16 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--dinov2', help='DINOv2 weights (HF folder, hub id in the cache, or .pth)')
     p.add_argument('--method', default='vdna-quantile', help='descriptor method')
     p.add_argument('--seq-len', type=int, default=5, help='frames per window L')
-    p.add_argument('--rate', type=float, help='replay rate in Hz (default: 4 = the bags\' '
-                   'own rate; 8 for the tiny backbone; 1 for DINOv2)')
+    p.add_argument('--rate', type=float, help='replay rate in Hz (default: 4, the rate of the '
+                   'bags; 8 for the tiny backbone; 1 for DINOv2)')
     p.add_argument('--top-k', type=int, default=10, help='candidates per query')
     p.add_argument('--tolerance', type=int, default=2, help='ground truth: +-frames')
     p.add_argument('--accept-distance', type=float,
-                   help='node.accept_distance (default: from the map\'s own distances)')
+                   help="node.accept_distance (default: from the map's own distances)")
     p.add_argument('--domain-id', type=int, default=int(os.environ.get('ROS_DOMAIN_ID', 42)),
                    help='ROS_DOMAIN_ID for the node and the replay (default $ROS_DOMAIN_ID/42)')
     p.add_argument('--workdir', help='keep the map, bags and logs here (default: temporary)')
-    p.add_argument('--json', help='write the live run\'s summary to this JSON file')
+    p.add_argument('--json', help="write the live run's summary to this JSON file")
     p.add_argument('--quiet', action='store_true', help='do not print every candidate')
     return p
 

@@ -152,7 +152,7 @@ class SearchIndex:
 
     def __init__(self, dim: int, kind: str = 'auto', auto_threshold: int = 20000,
                  rerank: int = 100, *, reduce_dim: int = 128, train_size: int = 2048,
-                 pca_sample: int = 2048, hnsw_m: int = 32, ef_construction: int = 80,
+                 pca_sample: int = 2048, hnsw_m: int = 32, ef_construction: int = 200,
                  ef_search: int = 128, storage: str = 'float32',
                  retrain_growth: float | None = None) -> None:
         """Create an empty index for ``dim``-dimensional descriptors."""

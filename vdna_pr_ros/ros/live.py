@@ -64,12 +64,12 @@ def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
     if cfg.vdna.seq_len == VdnaConfig().seq_len and cfg.vdna.seq_len != db.seq_len:
         changes['vdna'] = dataclasses.replace(cfg.vdna, seq_len=db.seq_len)
     for section, value in changes.items():
-        LOG.info('%s: using the map\'s settings %s', section, value)
+        LOG.info("%s: using the map's settings %s", section, value)
     return dataclasses.replace(cfg, **changes)
 
 
 def load_calibration(cfg: Config, backbone: Backbone, stored: LiveMap | None) -> Calibration:
-    """The calibration named by ``vdna.calibration``, else the one the map carries."""
+    """Load the calibration ``vdna.calibration`` names, else take the one the map carries."""
     if cfg.vdna.calibration:
         return calibration_for(cfg, backbone, None)
     if stored is None:
@@ -82,7 +82,7 @@ def load_calibration(cfg: Config, backbone: Backbone, stored: LiveMap | None) ->
 
 
 def build_live_method(cfg: Config, calibration: Calibration) -> Method:
-    """The descriptor method, refusing pure matchers (they cannot search a map live)."""
+    """Build the descriptor method, refusing pure matchers (they cannot search a map)."""
     method = build_method(cfg.descriptor, calibration.meta())
     if not method.has_descriptor:
         raise ConfigError(
@@ -190,4 +190,3 @@ class LivePipeline:
         """Write the map (prebuilt plus online entries) atomically; return its size."""
         self.map.save(path)
         return len(self.map)
-

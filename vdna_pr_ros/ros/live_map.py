@@ -105,7 +105,7 @@ class LiveMap:
         return entry
 
     def info(self, searched: int, frame_id: str) -> dict:
-        """The ``map`` block of a candidates document."""
+        """Return the ``map`` block of a candidates document."""
         return {'id': self.map_id, 'version': self.revision, 'size': len(self),
                 'searched': int(searched), 'frame_id': frame_id}
 

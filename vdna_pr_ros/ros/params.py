@@ -97,7 +97,7 @@ class ParamSpec:
     rule: Rule
 
     def descriptor(self) -> ParameterDescriptor:
-        """Build the ROS descriptor (type, description, range, read-only flag)."""
+        """Return the ROS ParameterDescriptor: type, description, range, read-only flag."""
         desc = ParameterDescriptor(name=self.name, type=_PTYPES[self.pytype],
                                    description=self.description, read_only=self.rule.read_only)
         if self.rule.choices:
@@ -137,7 +137,8 @@ def parameter_specs() -> list[ParamSpec]:
             name = f'{section}.{f.name}'
             default = getattr(defaults, f.name)
             if name not in RULES:
-                raise ConfigError(f'parameter {name!r} has no entry in vdna_pr_ros.ros.params.RULES')
+                raise ConfigError(
+                    f'parameter {name!r} has no entry in vdna_pr_ros.ros.params.RULES')
             specs.append(ParamSpec(name, default, type(default), docs.get(f.name, ''),
                                    RULES[name]))
     return specs

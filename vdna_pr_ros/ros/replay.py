@@ -9,6 +9,7 @@ publisher at a controlled rate, while a subscriber gathers ``~/candidates`` and
 from __future__ import annotations
 
 from dataclasses import dataclass
+import json
 import os
 from pathlib import Path
 import subprocess
@@ -89,6 +90,8 @@ def node_command(params_file: str | Path | None = None, overrides: dict | None =
     for key, value in (overrides or {}).items():
         if isinstance(value, bool):
             value = 'true' if value else 'false'
+        elif isinstance(value, str):
+            value = json.dumps(value)  # a YAML string even when it looks like a number
         cmd += ['-p', f'{key}:={value}']
     return cmd
 
@@ -137,6 +140,14 @@ class LiveClient:
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._thread.start()
+
+    def collect(self, msg_class: Any, topic: str, depth: int = 100) -> list:
+        """Subscribe to ``topic`` and return the list its messages are appended to."""
+        got: list = []
+        qos = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=depth,
+                         reliability=QoSReliabilityPolicy.RELIABLE)
+        self.node.create_subscription(msg_class, topic, got.append, qos)
+        return got
 
     def _spin(self) -> None:
         try:
@@ -258,7 +269,7 @@ class LiveClient:
 
 # -- scoring a live run ---------------------------------------------------------------------
 def ranked_entries(docs: Sequence[dict], k: int) -> np.ndarray:
-    """(queries, k) entry numbers of each document's candidates, padded with -1."""
+    """Return (queries, k) entry numbers of the documents' candidates, padded with -1."""
     out = np.full((len(docs), k), -1, np.int64)
     for row, doc in enumerate(docs):
         entries = [c['entry'] for c in doc['candidates'][:k]]
@@ -321,17 +332,16 @@ def summarise(client: LiveClient, frame_of: dict[int, int], map_frames: np.ndarr
 
 
 def format_summary(summary: dict) -> str:
-    """The readable end-of-run report."""
+    """Format the readable end-of-run report."""
     lines = [f'== live run: {summary.get("label", "")}',
              f'sent {summary["sent"]} frames at {summary["rate_hz"]:g} Hz in '
              f'{summary["replay_s"]} s; {summary["windows"]} candidate documents received']
     if 'recall' in summary:
         rec = summary['recall']['all_queries']
-        lines.append('live Recall@1 {:.1f}  Recall@5 {:.1f}  Recall@10 {:.1f}  (% of {} query '
-                     'windows, +-{} frames)'.format(100 * rec['1'], 100 * rec['5'],
-                                                   100 * rec['10'],
-                                                   summary['recall']['num_queries'],
-                                                   summary['tolerance_frames']))
+        pct = {n: 100 * rec[n] for n in ('1', '5', '10')}
+        lines.append(f'live Recall@1 {pct["1"]:.1f}  Recall@5 {pct["5"]:.1f}  Recall@10 '
+                     f'{pct["10"]:.1f}  (% of {summary["recall"]["num_queries"]} query windows, '
+                     f'+-{summary["tolerance_frames"]} frames)')
         prec = summary['accepted_precision']
         lines.append(f'accepted {summary["accepted"]} best matches'
                      + (f', {100 * prec:.1f} % of them correct' if prec is not None else ''))

@@ -28,6 +28,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -35,7 +36,6 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import (
     qos_profile_sensor_data, QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy)
-from rcl_interfaces.msg import SetParametersResult
 from std_srvs.srv import SetBool, Trigger
 
 from vdna_pr_ros.errors import ActivationError, DecodeError, VdnaPrError

@@ -1,0 +1,227 @@
+"""Encoder E and head W: shapes, per-neuron normalisation, checkpoints, methods, selection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vdna_pr_ros.backbones.onnx_backbone import MOBILENET_V2_LAYERS
+from vdna_pr_ros.config import DescriptorConfig, EncoderConfig
+from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
+from vdna_pr_ros.encoder.model import code_descriptor, NeuronEncoder, TrainingHead
+from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
+from vdna_pr_ros.features import TraverseFeatures
+from vdna_pr_ros.methods import build_method
+from vdna_pr_ros.selection import select_neurons, selected_layers
+from vdna_pr_ros.vdna.calibration import Calibration
+from vdna_pr_ros.vdna.distances import emd_per_neuron
+from vdna_pr_ros.vdna.histogram import normalise
+from vdna_pr_ros.vdna.quantiles import quantile_codes, quantile_emd
+
+MNV2_NEURONS = (576, 576, 576, 576, 960, 960, 960, 960, 960, 960, 1280)
+
+
+def _hist(rows: int, bins: int, seed: int = 0) -> torch.Tensor:
+    gen = torch.Generator().manual_seed(seed)
+    return normalise(torch.randint(0, 6, (rows, bins), generator=gen) ** 2)
+
+
+def _calibration(bins: int = 20, neurons=(6, 10), backbone: str = 'tiny:test',
+                 shift: float = 0.0) -> Calibration:
+    n = sum(neurons)
+    return Calibration(backbone, tuple(f'layer{i + 1}' for i in range(len(neurons))),
+                       tuple(neurons), bins, torch.zeros(n) + shift, torch.ones(n) * 6)
+
+
+def _features(calib: Calibration, frames: int = 9, seed: int = 0) -> TraverseFeatures:
+    gen = torch.Generator().manual_seed(seed)
+    counts = torch.randint(0, 4, (frames, calib.n_neurons, calib.bins), generator=gen)
+    return TraverseFeatures(counts.to(torch.uint8).numpy(),
+                            np.zeros((frames, calib.n_neurons), np.float32),
+                            np.zeros((frames, 6, 8, 3), np.uint8), np.arange(frames),
+                            [f'f{i}' for i in range(frames)], calib.meta())
+
+
+def _checkpoint(tmp_path, calib: Calibration, name: str = 'e.pt') -> str:
+    torch.manual_seed(0)
+    ckpt = EncoderCheckpoint(NeuronEncoder(calib.bins), TrainingHead(calib.n_neurons, 4, 16),
+                             calib, 5, EncoderConfig(head_dim=16), {'traverses': ['a', 'b']})
+    path = tmp_path / name
+    ckpt.save(path)
+    return str(path)
+
+
+def test_encoder_shapes_and_unit_codes():
+    enc = NeuronEncoder(100)
+    codes = enc(_hist(3 * 7, 100).view(3, 7, 100))
+    assert codes.shape == (3, 7, 4)
+    assert torch.allclose(codes.norm(dim=-1), torch.ones(3, 7), atol=1e-5)
+    desc = code_descriptor(codes)
+    assert desc.shape == (3, 28)
+    assert torch.allclose(desc.norm(dim=1), torch.ones(3), atol=1e-5)
+
+
+def test_codes_are_per_neuron():
+    # E is shared, not mixed across neurons: a neuron's code ignores the other neurons
+    enc = NeuronEncoder(50)
+    hist = _hist(10, 50)
+    alone = enc.encode(hist[3:4])
+    together = enc.encode(hist)
+    assert torch.allclose(alone[0], together[3], atol=1e-6)
+    assert not torch.allclose(together[0], together[1])  # no collapse at initialisation
+
+
+@pytest.mark.parametrize('bins', [100, 500, 37])
+def test_unrolled_gemms_equal_the_convolutions(bins):
+    enc = NeuronEncoder(bins)
+    hist = _hist(40, bins)
+    assert torch.allclose(enc(hist), enc.reference_forward(hist), atol=1e-5)
+    weights = torch.arange(4.0)
+    grads = []
+    for fn in (enc, enc.reference_forward):
+        enc.zero_grad()
+        (fn(hist) * weights).sum().backward()
+        grads.append([p.grad.clone() for p in enc.parameters()])
+    for fast, ref in zip(*grads):
+        assert (fast - ref).norm() <= 1e-4 * ref.norm() + 1e-6
+
+
+def test_six_convs_and_three_linears():
+    enc = NeuronEncoder(500)
+    assert len(enc.convs) == 6 and len(enc.linears) == 3
+    assert enc.convs[0].kernel_size == enc.convs[0].stride == (25,)  # 500 bins -> 20 patches
+
+
+def test_encoder_rejects_bad_shapes():
+    with pytest.raises(ConfigError, match='six conv layers'):
+        NeuronEncoder(100, EncoderConfig(channels=[8, 8, 8]))
+    with pytest.raises(ConfigError, match='must patchify'):
+        NeuronEncoder(100, EncoderConfig(kernels=[5, 3, 3, 3, 3, 3], strides=[2, 1, 1, 1, 1, 1]))
+    with pytest.raises(ConfigError, match='shrink'):
+        NeuronEncoder(10, EncoderConfig(strides=[0, 9, 9, 9, 9, 9]))
+    with pytest.raises(ConfigError, match='100-bin'):
+        NeuronEncoder(100)(torch.rand(2, 50))
+
+
+def test_head_subset_is_the_rescaled_column_sum():
+    head = TrainingHead(12, 4, 8)
+    codes = torch.nn.functional.normalize(torch.randn(3, 12, 4), dim=-1)
+    sub = torch.tensor([1, 5, 7])
+    got = head(codes[:, sub], sub)
+    raw = torch.einsum('wnh,dnh->wd', codes[:, sub], head.weight[:, sub]) * 4 + head.bias
+    assert torch.allclose(got, torch.nn.functional.normalize(raw, dim=-1), atol=1e-6)
+    assert head(codes).shape == (3, 8)
+    with pytest.raises(ConfigError, match='expects codes of 12'):
+        head(codes[:, :5])
+
+
+def test_checkpoint_round_trip_is_self_contained(tmp_path):
+    calib = _calibration()
+    path = _checkpoint(tmp_path, calib)
+    ckpt = EncoderCheckpoint.load(path)
+    assert ckpt.calibration.calibration_id == calib.calibration_id
+    assert torch.equal(ckpt.calibration.lo, calib.lo) and torch.equal(ckpt.calibration.hi, calib.hi)
+    assert ckpt.seq_len == 5 and ckpt.training_data == {'traverses': ['a', 'b']}
+    assert ckpt.calibration.layer_names == calib.layer_names
+    hist = _hist(16, calib.bins)
+    torch.manual_seed(0)
+    fresh = NeuronEncoder(calib.bins)
+    assert torch.allclose(ckpt.encoder.encode(hist), fresh.encode(hist))
+    ckpt.check_compatible(calib.meta())
+
+
+def test_checkpoint_refuses_other_backbone_or_calibration(tmp_path):
+    path = _checkpoint(tmp_path, _calibration())
+    ckpt = EncoderCheckpoint.load(path)
+    with pytest.raises(IncompatibleArtefactError, match='backbone'):
+        ckpt.check_compatible(_calibration(backbone='tiny:other').meta())
+    with pytest.raises(IncompatibleArtefactError, match='calibration'):
+        ckpt.check_compatible(_calibration(shift=-0.5).meta())
+    with pytest.raises(IncompatibleArtefactError, match='bins'):
+        ckpt.check_compatible(_calibration(bins=30).meta())
+    with pytest.raises(IncompatibleArtefactError, match='layer list'):
+        ckpt.check_compatible({**_calibration().meta(), 'layer_names': ['x', 'y']})
+
+
+def test_checkpoint_file_errors(tmp_path):
+    with pytest.raises(ArtefactFormatError, match='does not exist'):
+        EncoderCheckpoint.load(tmp_path / 'missing.pt')
+    bad = tmp_path / 'bad.pt'
+    bad.write_bytes(b'not a checkpoint')
+    with pytest.raises(ArtefactFormatError, match='not a readable'):
+        EncoderCheckpoint.load(bad)
+    _calibration().save(tmp_path / 'calib.pt')
+    with pytest.raises(ArtefactFormatError, match="expected a 'vdna-pr-encoder'"):
+        EncoderCheckpoint.load(tmp_path / 'calib.pt')
+
+
+def test_vdna_pr_methods(tmp_path):
+    calib = _calibration()
+    path = _checkpoint(tmp_path, calib)
+    feats = _features(calib)
+    codes = build_method(DescriptorConfig(method='vdna-pr', checkpoint=path), calib.meta())
+    desc = codes.window_descriptors(feats, 5)
+    assert desc.shape == (5, 16 * 4)
+    assert np.allclose(np.linalg.norm(desc, axis=1), 1, atol=1e-5)
+    last = build_method(DescriptorConfig(method='vdna-pr', checkpoint=path, selection='-1'),
+                        calib.meta())
+    assert last.window_descriptors(feats, 5).shape == (5, 10 * 4)
+    assert np.allclose(last.window_descriptors(feats, 5), desc[:, 24:] * np.sqrt(16 / 10),
+                       atol=1e-5)
+    head = build_method(DescriptorConfig(method='vdna-pr-w', checkpoint=path), calib.meta())
+    assert head.window_descriptors(feats, 5).shape == (5, 16)
+    assert codes.describe()['encoder_id'] == EncoderCheckpoint.load(path).encoder_id
+
+
+def test_vdna_pr_methods_refuse_bad_input(tmp_path):
+    calib = _calibration()
+    path = _checkpoint(tmp_path, calib)
+    with pytest.raises(IncompatibleArtefactError, match='calibration'):
+        build_method(DescriptorConfig(method='vdna-pr', checkpoint=path),
+                     _calibration(shift=0.5).meta())
+    with pytest.raises(ConfigError, match='descriptor.checkpoint'):
+        build_method(DescriptorConfig(method='vdna-pr'), calib.meta())
+    with pytest.raises(ConfigError, match='projects all neurons'):
+        build_method(DescriptorConfig(method='vdna-pr-w', checkpoint=path, selection='-1'),
+                     calib.meta())
+    with pytest.raises(ConfigError, match='out of range'):
+        build_method(DescriptorConfig(method='vdna-pr', checkpoint=path, selection='3'),
+                     calib.meta())
+
+
+@pytest.mark.parametrize('spec,layers,count', [
+    ('all', MOBILENET_V2_LAYERS, 9344),
+    ('-1', ('Conv_1',), 1280),
+    ('11', ('Conv_1',), 1280),
+    ('10:11', MOBILENET_V2_LAYERS[9:], 2240),
+    ('-3:-1', MOBILENET_V2_LAYERS[8:], 3200),
+    ('expanded_conv_16/expand,Conv_1', ('expanded_conv_16/expand', 'Conv_1'), 2240),
+])
+def test_neuron_selection_by_name(spec, layers, count):
+    assert tuple(selected_layers(spec, MOBILENET_V2_LAYERS)) == tuple(layers)
+    idx = select_neurons(spec, MOBILENET_V2_LAYERS, MNV2_NEURONS)
+    assert idx.numel() == count
+    assert torch.equal(idx, idx.unique())  # sorted, no duplicates
+    offsets = np.cumsum((0,) + MNV2_NEURONS)
+    first = offsets[list(MOBILENET_V2_LAYERS).index(layers[0])]
+    assert idx[0].item() == first
+
+
+def test_neuron_selection_rejects_unknown_names():
+    with pytest.raises(ConfigError, match="'block12' is neither"):
+        select_neurons('block12', MOBILENET_V2_LAYERS, MNV2_NEURONS)
+    with pytest.raises(ConfigError, match='empty'):
+        select_neurons('5:3', MOBILENET_V2_LAYERS, MNV2_NEURONS)
+
+
+def test_quantile_distance_of_point_masses_is_exact_emd():
+    # one point mass per neuron: every quantile moves by the same amount, so k = 4 is exact
+    bins = 10
+    a, b = torch.zeros(3, bins), torch.zeros(3, bins)
+    a[torch.arange(3), torch.tensor([0, 2, 9])] = 1
+    b[torch.arange(3), torch.tensor([5, 2, 1])] = 1
+    exact = emd_per_neuron(a, b)
+    approx = quantile_emd(quantile_codes(a, 4), quantile_codes(b, 4))
+    assert exact.tolist() == pytest.approx([1.0, 0.0, 1.6])
+    assert approx.tolist() == pytest.approx(exact.tolist(), abs=1e-6)

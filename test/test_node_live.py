@@ -1,0 +1,62 @@
+"""Across processes on the shared bags: live Recall@1 of the node vs ``vdna-pr-eval`` offline.
+
+The map is built by ``vdna-pr-map`` from the day_right bag (raw Image, .db3) with the shared
+MobileNetV2; a publisher in this process plays every frame of the day_left bag
+(CompressedImage, .mcap) into the node over DDS at the bags' own 4 Hz; the candidates are
+checked against the JSON schema and scored with the same ground truth (+-2 frames) as the
+offline evaluation of the same data.
+"""
+
+from __future__ import annotations
+
+import json
+
+from conftest import require_shared
+from node_support import RunningNode
+
+from vdna_pr_ros.cli import eval as eval_cli
+from vdna_pr_ros.cli import map as map_cli
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.ros.candidates import SCHEMA_VERSION
+from vdna_pr_ros.ros.replay import live_recall, read_bag_images
+
+RATE_HZ = 4.0
+#: Live and offline R@1 may differ by this much (dropped frames change a few windows).
+POINTS = 0.05
+
+
+def test_live_recall_matches_offline_evaluation(tmp_path, monkeypatch):
+    model = require_shared('models', 'mobilenet_v2_1.0_224.onnx')
+    right = require_shared('data', 'bags', 'gardens_point_day_right')
+    left = require_shared('data', 'bags', 'gardens_point_day_left')
+    common = ['--backbone', f'onnx:{model}', '--method', 'vdna-quantile', '--seq-len', '5',
+              '--cache-dir', str(tmp_path / 'cache')]
+    map_path = tmp_path / 'map.pt'
+    assert map_cli.main(['--map-source', str(right), '--out', str(map_path), *common]) == 0
+    results = tmp_path / 'offline.json'
+    assert eval_cli.main(['--map-source', str(right), '--query-source', str(left),
+                          '--tolerance-frames', '2', '--json', str(results), *common]) == 0
+    offline = json.loads(results.read_text())['recall']['all_queries']['1']
+
+    queries = read_bag_images(left)
+    assert len(queries.messages) == 200 and queries.transport == 'compressed'
+    overrides = {'node.map_path': str(map_path), 'node.image_topic': queries.topic,
+                 'node.image_transport': 'compressed', 'node.qos': 'reliable',
+                 'node.top_k': 10, 'node.accept_distance': 0.2}
+    with RunningNode(tmp_path, monkeypatch, overrides, transport='compressed') as node:
+        cli = node.client
+        cli.play(queries.messages, RATE_HZ)
+        cli.wait_quiet(3.0, timeout=60)
+        docs = list(cli.docs)
+        assert not cli.invalid
+        assert node.proc.poll() is None, node.log()
+    assert len(docs) >= 190, f'{len(docs)} windows for 196 possible'
+    assert all(d['schema_version'] == SCHEMA_VERSION for d in docs)
+    assert all(d['window']['length'] == 5 and len(d['candidates']) == 10 for d in docs)
+    db = MapDatabase.load(map_path)
+    frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    live = live_recall(docs, frame_of, db.frame_indices[:, -1], tolerance=2).to_dict()
+    live_r1 = live['all_queries']['1']
+    print(f'live R@1 {live_r1:.3f} vs offline R@1 {offline:.3f} ({len(docs)} windows)')
+    assert abs(live_r1 - offline) <= POINTS, (live_r1, offline)
+    assert live_r1 > 0.5
