@@ -75,7 +75,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help='per-component noise of queries around their entry (default 0.3)')
     p.add_argument('--rerank', type=int, default=100)
     p.add_argument('--reduce-dim', type=int, default=128)
-    p.add_argument('--ef-search', type=int, default=128)
+    p.add_argument('--nprobe', type=int, default=32)
     p.add_argument('--storage', choices=('auto', 'float32', 'float16'), default='auto')
     p.add_argument('--max-f32-gib', type=float, default=4.0,
                    help='with --storage auto, use float16 above this many GiB (default 4)')
@@ -119,14 +119,16 @@ def make_queries(n: int, dim: int, args: argparse.Namespace) -> tuple[np.ndarray
 
 
 def build_index(n: int, dim: int, storage: str, args: argparse.Namespace) -> SearchIndex:
-    """Train on an evenly spaced sample of the map, then add the map place by place."""
-    index = SearchIndex(dim, kind='approx', rerank=args.rerank, reduce_dim=args.reduce_dim,
-                        ef_search=args.ef_search, storage=storage)
-    sample_ids = np.unique(np.linspace(0, n - 1, min(n, index.pca_sample)).round())
-    index.train(entries_by_id(sample_ids.astype(np.int64), dim, args))
+    """Add the map place by place; the index trains inside the last add, on the whole map.
+
+    This is what ``MapDatabase.index()`` does with a complete map: PCA on ``pca_sample``
+    evenly spaced entries, k-means on every entry's reduced vector.
+    """
+    index = SearchIndex(dim, kind='approx', train_size=n, rerank=args.rerank,
+                        reduce_dim=args.reduce_dim, nprobe=args.nprobe, storage=storage)
     epp = args.entries_per_place
-    places_per_chunk = max(1, (256 << 20) // (4 * dim * epp))
     n_places = -(-n // epp)
+    places_per_chunk = max(1, (256 << 20) // (4 * dim * epp))
     for p0 in tqdm(range(0, n_places, places_per_chunk), desc=f'add {n}x{dim}', leave=False):
         p1 = min(n_places, p0 + places_per_chunk)
         chunk = np.concatenate([place_entries(p, dim, args) for p in range(p0, p1)])
@@ -192,6 +194,7 @@ def run_config(n: int, dim: int, args: argparse.Namespace) -> list[dict]:
                      'p50': np.percentile(lat, 50), 'p95': np.percentile(lat, 95),
                      'timed': count, 'agree': agree.mean(),
                      'build_s': build_s if method == 'approx' else float('nan'),
+                     'cells': index.cells if method == 'approx' else 0,
                      'self_hit': (gt_ids == src).mean()})
     del index
     gc.collect()
@@ -201,20 +204,20 @@ def run_config(n: int, dim: int, args: argparse.Namespace) -> list[dict]:
 def markdown(rows: list[dict], args: argparse.Namespace) -> str:
     """Format result rows as a Markdown table with a header line of settings."""
     head = (f'threads={args.threads}, k={args.k}, rerank={args.rerank}, '
-            f'reduce_dim={args.reduce_dim}, ef_search={args.ef_search}, '
+            f'reduce_dim={args.reduce_dim}, nprobe={args.nprobe}, '
             f'entries/place={args.entries_per_place}, noise entry/query='
             f'{args.entry_noise}/{args.query_noise}, queries={args.queries}, '
             f'faiss {faiss.__version__}')
     lines = [head, '',
              '| entries | dim | method | storage | p50 ms | p95 ms | timed queries | '
-             'top-1 agreement with exact | build s | exact top-1 = source entry |',
-             '|---:|---:|---|---|---:|---:|---:|---:|---:|---:|']
+             'top-1 agreement with exact | build s | IVF cells | exact top-1 = source entry |',
+             '|---:|---:|---|---|---:|---:|---:|---:|---:|---:|---:|']
     for r in rows:
         build = '' if np.isnan(r['build_s']) else f'{r["build_s"]:.1f}'
         agree = '(reference)' if r['method'] == 'flat' else f'{100 * r["agree"]:.1f}%'
         lines.append(
             f'| {r["n"]} | {r["dim"]} | {r["method"]} | {r["storage"]} | {r["p50"]:.2f} | '
-            f'{r["p95"]:.2f} | {r["timed"]} | {agree} | {build} | '
+            f'{r["p95"]:.2f} | {r["timed"]} | {agree} | {build} | {r["cells"] or ""} | '
             f'{100 * r["self_hit"]:.1f}% |')
     return '\n'.join(lines) + '\n'
 

@@ -7,8 +7,8 @@ import os
 from pathlib import Path
 import signal
 import subprocess
-import sys
 
+import cv2
 import numpy as np
 
 from vdna_pr_ros.backbones import build_backbone
@@ -39,7 +39,6 @@ def route(n: int, seed: int = 0, width: int = 96, height: int = 72) -> list[np.n
     """Frames of a camera panning along a random textured strip (consecutive frames overlap)."""
     rng = np.random.default_rng(seed)
     coarse = rng.integers(0, 256, (height // 8, (width + 6 * n) // 8 + 2, 3), dtype=np.uint8)
-    import cv2
     strip = cv2.resize(coarse, (coarse.shape[1] * 8, height), interpolation=cv2.INTER_CUBIC)
     strip = np.clip(strip.astype(np.int16) + rng.integers(-20, 21, strip.shape), 0, 255)
     strip = strip.astype(np.uint8)
@@ -124,6 +123,3 @@ def run_node_until_exit(overrides: dict, domain: int, log_path: Path,
                           timeout=timeout)
     log_path.write_text(done.stdout + done.stderr)
     return done.returncode, done.stdout + done.stderr
-
-
-PYTHON = sys.executable

@@ -104,14 +104,15 @@ def test_encoder_rejects_bad_shapes():
         NeuronEncoder(100)(torch.rand(2, 50))
 
 
-def test_head_subset_is_the_rescaled_column_sum():
+def test_head_subset_uses_the_matching_columns():
     head = TrainingHead(12, 4, 8)
     codes = torch.nn.functional.normalize(torch.randn(3, 12, 4), dim=-1)
     sub = torch.tensor([1, 5, 7])
-    got = head(codes[:, sub], sub)
-    raw = torch.einsum('wnh,dnh->wd', codes[:, sub], head.weight[:, sub]) * 4 + head.bias
-    assert torch.allclose(got, torch.nn.functional.normalize(raw, dim=-1), atol=1e-6)
+    masked = torch.zeros_like(codes)
+    masked[:, sub] = codes[:, sub]
+    assert torch.allclose(head(codes[:, sub], sub), head(masked), atol=1e-6)
     assert head(codes).shape == (3, 8)
+    assert torch.allclose(head(codes).norm(dim=1), torch.ones(3))
     with pytest.raises(ConfigError, match='expects codes of 12'):
         head(codes[:, :5])
 

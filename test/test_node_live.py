@@ -16,6 +16,7 @@ from node_support import RunningNode
 
 from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
+from vdna_pr_ros.mapping import map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION
 from vdna_pr_ros.ros.replay import live_recall, read_bag_images
@@ -33,9 +34,13 @@ def test_live_recall_matches_offline_evaluation(tmp_path, monkeypatch):
               '--cache-dir', str(tmp_path / 'cache')]
     map_path = tmp_path / 'map.pt'
     assert map_cli.main(['--map-source', str(right), '--out', str(map_path), *common]) == 0
+    # The map's own (domain) calibration: eval then reuses the map traverse's cached features.
+    calibration = tmp_path / 'calibration.pt'
+    map_calibration(MapDatabase.load(map_path)).save(calibration)
     results = tmp_path / 'offline.json'
     assert eval_cli.main(['--map-source', str(right), '--query-source', str(left),
-                          '--tolerance-frames', '2', '--json', str(results), *common]) == 0
+                          '--calibration', str(calibration), '--tolerance-frames', '2',
+                          '--json', str(results), *common]) == 0
     offline = json.loads(results.read_text())['recall']['all_queries']['1']
 
     queries = read_bag_images(left)

@@ -1,7 +1,8 @@
-"""Start-up: a prebuilt map is adopted and used; a missing, corrupt or incompatible one fails fast."""
+"""Start-up: a prebuilt map is adopted and used; a missing, corrupt or incompatible map fails."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 
 from node_support import (
@@ -17,7 +18,7 @@ N = 16
 
 @pytest.fixture(scope='module')
 def tiny_map(tmp_path_factory):
-    """A map of a 16-frame traverse built by vdna-pr-map with the tiny random backbone."""
+    """Build a map of a 16-frame traverse with vdna-pr-map and the tiny random backbone."""
     folder = tmp_path_factory.mktemp('map')
     frames = route(N, seed=11)
     bag = folder / 'traverse'
@@ -61,7 +62,7 @@ def test_bad_maps_fail_fast_with_a_clear_message(tmp_path, tiny_map):
     ]
     procs = []
     for overrides, _ in cases:  # started together: each fails within seconds
-        env = dict(__import__('os').environ, **LOCAL_DDS, ROS_DOMAIN_ID=str(new_domain()))
+        env = dict(os.environ, **LOCAL_DDS, ROS_DOMAIN_ID=str(new_domain()))
         procs.append(subprocess.Popen(node_command(None, overrides), env=env, cwd=REPO,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True))

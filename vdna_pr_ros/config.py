@@ -104,6 +104,8 @@ class TrainConfig:
     refresh_every: int = 1500
     positives_per_triplet: int = 1
     negatives_per_triplet: int = 5
+    #: Negatives are drawn at random among this many hardest ones (0 = the hardest, paper).
+    negatives_from_top: int = 0
     batch_triplets: int = 4
     #: Ground truth: positives within this many frames (index GT) or metres (metric GT).
     pos_frames: int = 1
@@ -129,6 +131,11 @@ class TrainConfig:
     mining_neurons: int = 0
     #: Neurons used for the per-epoch validation (0 = all); a fixed random subset.
     val_neurons: int = 0
+    #: Steps teaching E the EMD geometry before triplet training (0 = off): code distances
+    #: regress onto the exact 1-D EMD between the same neuron's histograms in two windows.
+    pretrain_steps: int = 0
+    #: Window pairs per pretraining step (half across-season positives, half random).
+    pretrain_pairs: int = 16
     #: Triplets per epoch (0 = one per query window with a positive).
     triplets_per_epoch: int = 0
     #: Validation descriptor that picks the best checkpoint: ``codes`` (vdna-pr) or ``head``.

@@ -91,7 +91,7 @@ class LocalRoute:
     """Local features of the training traverses, described by window id."""
 
     def __init__(self, locals_: list[np.ndarray], seq_len: int) -> None:
-        """Number the windows of every traverse."""
+        """Keep the local features and number their windows."""
         self.locals = locals_
         self.seq_len = seq_len
         self.windows = route_windows([len(x) for x in locals_], seq_len)

@@ -126,6 +126,19 @@ def node_executable() -> str | None:
     return str(exe) if exe.is_file() and os.access(exe, os.X_OK) else None
 
 
+def params_file() -> Path | None:
+    """``config/vpr_node.yaml`` of the installed package, else of this source tree."""
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        share = Path(get_package_share_directory('vdna_pr_ros'))
+    except (ImportError, LookupError, ValueError, OSError):
+        share = REPO
+    for folder in (share, REPO):
+        if (folder / 'config' / 'vpr_node.yaml').is_file():
+            return folder / 'config' / 'vpr_node.yaml'
+    return None
+
+
 def build_map(map_bag: Path, backbone: str, out: Path, seq_len: int, method: str,
               pose_topic: str | None = None) -> None:
     """Run ``vdna-pr-map`` (in this process) on the reference traverse."""
@@ -139,14 +152,14 @@ def build_map(map_bag: Path, backbone: str, out: Path, seq_len: int, method: str
 
 
 def auto_accept_distance(db) -> float:
-    """Pick a threshold from the map: 5th percentile of distances between distant places."""
+    """Pick a threshold from the map: 1st percentile of distances between distant places."""
     desc = np.asarray(db.descriptors, np.float64)
     sample = desc[np.linspace(0, len(desc) - 1, min(len(desc), 300)).astype(int)]
     frames = np.asarray(db.frame_indices)[:, -1]
     frames = frames[np.linspace(0, len(desc) - 1, min(len(desc), 300)).astype(int)]
     d = np.sqrt(np.maximum(((sample[:, None] - sample[None]) ** 2).sum(-1), 0))
     far = np.abs(frames[:, None] - frames[None]) > 10
-    return float(np.percentile(d[far], 5)) if far.any() else float(np.median(d))
+    return float(np.percentile(d[far], 1)) if far.any() else float(np.median(d))
 
 
 def parser() -> argparse.ArgumentParser:
@@ -212,9 +225,7 @@ def command(args: argparse.Namespace, work: Path) -> int:
                  'node.image_transport': queries.transport, 'node.qos': 'reliable',
                  'node.top_k': args.top_k, 'node.accept_distance': accept}
     exe = node_executable()
-    cmd = replay.node_command(REPO / 'config' / 'vpr_node.yaml'
-                              if (REPO / 'config' / 'vpr_node.yaml').is_file() else None,
-                              overrides, exe)
+    cmd = replay.node_command(params_file(), overrides, exe)
     print(f'$ {" ".join(cmd)}', flush=True)
     log_path = work / 'vpr_node.log'
     proc = replay.start_node(cmd, args.domain_id, log_path)

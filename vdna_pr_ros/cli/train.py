@@ -23,7 +23,7 @@ from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.io.sources import open_source
 from vdna_pr_ros.training.data import calibrate_on, load_or_extract, split_at_name
 from vdna_pr_ros.training.labels import make_labels
-from vdna_pr_ros.training.trainer import Trainer
+from vdna_pr_ros.training.trainer import check_train_config, Trainer
 from vdna_pr_ros.training.windows import make_windows
 from vdna_pr_ros.vdna.calibration import Calibration
 
@@ -58,6 +58,7 @@ def _apply(cfg: Config, args: argparse.Namespace) -> Config:
     if len(cfg.train.traverses) < 2:
         raise ConfigError(f'train.traverses {cfg.train.traverses!r}: give at least two '
                           'traverses of the same route (e.g. Nordland summer and winter)')
+    check_train_config(cfg.train)
     if cfg.train.gt != 'frames':
         raise ConfigError(f'train.gt {cfg.train.gt!r}: this tool supports frames (same index = '
                           'same place); metric ground truth needs poses in the caches')

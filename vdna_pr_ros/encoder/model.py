@@ -198,7 +198,11 @@ class NeuronEncoder(nn.Module):
 
 
 class TrainingHead(nn.Module):
-    """W: concatenated codes (windows, N, h) -> (windows, d), L2-normalised."""
+    """W: concatenated codes (windows, N, h) -> (windows, d), L2-normalised.
+
+    W has no bias: with one, a large bias maps every window to the same direction, a collapse
+    the triplet loss with hard negatives otherwise finds within a few hundred steps.
+    """
 
     def __init__(self, n_neurons: int, code_dim: int = 4, out_dim: int = 128) -> None:
         super().__init__()
@@ -206,20 +210,14 @@ class TrainingHead(nn.Module):
         weight = torch.empty(out_dim, n_neurons, code_dim)
         nn.init.normal_(weight, std=1.0 / math.sqrt(n_neurons * code_dim))
         self.weight = nn.Parameter(weight)
-        self.bias = nn.Parameter(torch.zeros(out_dim))
 
     def forward(self, codes: torch.Tensor, neurons: torch.Tensor | None = None) -> torch.Tensor:
-        """Project codes of all neurons, or of the subset ``neurons`` (W's matching columns).
-
-        A subset's projection is rescaled by N / |subset|, the unbiased estimate of the full
-        sum; after the final L2 normalisation only the bias feels that scale.
-        """
+        """Project codes of all neurons, or of the subset ``neurons`` (W's matching columns)."""
         weight = self.weight if neurons is None else self.weight[:, neurons]
         if codes.shape[-2:] != weight.shape[1:]:
             raise ConfigError(f'head W expects codes of {weight.shape[1]} neurons x '
                               f'{weight.shape[2]}, got {tuple(codes.shape[-2:])}')
-        scale = 1.0 if neurons is None else self.n_neurons / weight.shape[1]
-        out = torch.einsum('wnh,dnh->wd', codes, weight) * scale + self.bias
+        out = torch.einsum('wnh,dnh->wd', codes, weight)
         return nn.functional.normalize(out, dim=-1)
 
 

@@ -3,42 +3,38 @@
 Index kinds (``SearchIndex(kind=...)``):
 
 ``flat``
-    Exhaustive exact search (``faiss.IndexFlatL2``; with ``storage='float16'`` a float16
-    ``faiss.IndexScalarQuantizer``, exact for the float16-rounded vectors).
+    Exhaustive exact search over the stored full vectors: ``faiss.IndexFlatL2``, or with
+    ``storage='float16'`` (any kind) a float16 ``faiss.IndexScalarQuantizer``, whose search
+    is exact for the float16-rounded vectors and whose memory is half.
 ``approx``
-    Once ``train_size`` entries exist, a PCA projection to ``reduce_dim`` dimensions (fitted
-    deterministically: an evenly spaced sample of ``pca_sample`` entries, randomized range
-    finder with a fixed seed, fixed component signs) feeds an HNSW graph over the reduced
-    vectors. It returns a shortlist of ``rerank`` candidates that ``faiss.IndexRefine``
-    re-ranks with exact L2 against the stored full vectors (float32, or float16 with
-    ``storage='float16'`` to halve memory). Until
-    ``train_size`` entries exist the index is exact and flat. Entries added after training are
-    projected with the PCA fitted at training time; with ``retrain_growth=g`` the PCA and
-    graph are rebuilt whenever the index has grown g-fold since (a pause of about a build).
+    Once ``train_size`` entries exist: a PCA projection to ``reduce_dim`` dimensions, an
+    inverted file (``faiss.IndexIVFFlat``, ``nlist`` k-means cells, ``nprobe`` visited) over
+    the reduced vectors proposes ``rerank`` candidates, and ``faiss.IndexRefine`` re-ranks
+    them with exact L2 against the stored full vectors. Training is deterministic: the PCA uses an evenly
+    spaced sample of ``pca_sample`` entries and a randomized range finder with a fixed seed,
+    k-means a fixed seed. Until ``train_size`` entries exist the index is exact and flat.
+    Later entries are projected and assigned with the model fitted at training time; with
+    ``retrain_growth=g`` the model is refitted whenever the index has grown g-fold since.
 ``auto``
     ``flat`` below ``auto_threshold`` entries, then switches to ``approx`` (a one-off training
     pass over every entry stored so far).
 
 Entries are numbered 0, 1, ... in insertion order. Distances returned by :meth:`SearchIndex.search`
 are true Euclidean distances (the square root of faiss' squared L2), ``inf`` where the index is
-``-1`` (fewer than ``k`` admissible entries). ``max_entry`` is applied inside faiss with an
-``IDSelectorRange``, so the restriction costs no Python work per entry.
+``-1`` (fewer than ``k`` admissible entries). ``max_entry`` is applied inside faiss with a
+sorted ``IDSelectorRange`` (inverted lists hold increasing ids, so faiss bisects them), so the
+restriction costs no Python work per entry. When it hides so much of the map that the
+inverted file would have to visit nearly every cell, the exact store is scanned instead.
 
-The approximate index answers from the exact store instead when ``max_entry`` hides so much
-of the map that a filtered graph walk would cost more than an exact scan of the admissible
-entries.
-
-Single-query latency on a busy CPU: faiss' OpenMP threads spin while idle; run processes that
-search one query at a time with ``OMP_WAIT_POLICY=PASSIVE`` (set before faiss loads) or with
-``faiss.omp_set_num_threads(1)``, otherwise a 0.5 ms search can take 5-10 ms.
-
-Graph construction under several OpenMP threads may link nodes in a slightly different order
-from run to run; exact re-ranking hides this unless the true neighbour leaves the shortlist.
+Single-query latency on a busy CPU: idle OpenMP (faiss) and OpenBLAS (numpy) threads spin;
+run processes that search one query at a time with ``OMP_WAIT_POLICY=PASSIVE`` set before
+faiss loads (or ``faiss.omp_set_num_threads(1)``), otherwise a 1 ms search can take 5-10 ms.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from typing import Any, Callable
 
 import faiss
@@ -53,6 +49,9 @@ KINDS = ('auto', 'flat', 'approx')
 STORAGES = ('float32', 'float16')
 #: Bytes of full vectors handled at once when copying or projecting stored entries.
 _CHUNK_BYTES = 256 << 20
+#: Fixed seeds: the PCA's random range finder and faiss' k-means.
+PCA_SEED = 0
+KMEANS_SEED = 1234
 
 
 def _faiss_call(what: str, fn: Callable[[], Any]) -> Any:
@@ -152,39 +151,40 @@ class SearchIndex:
 
     def __init__(self, dim: int, kind: str = 'auto', auto_threshold: int = 20000,
                  rerank: int = 100, *, reduce_dim: int = 128, train_size: int = 2048,
-                 pca_sample: int = 2048, hnsw_m: int = 32, ef_construction: int = 200,
-                 ef_search: int = 128, storage: str = 'float32',
-                 retrain_growth: float | None = None) -> None:
-        """Create an empty index for ``dim``-dimensional descriptors."""
+                 pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 32,
+                 storage: str = 'float32', retrain_growth: float | None = None) -> None:
+        """Create an empty index for ``dim``-dimensional descriptors.
+
+        ``nlist`` None picks ``min(4 sqrt(n), n / 39)`` cells for the n entries present at
+        training time (faiss' k-means wants >= 39 points per cell).
+        """
         if kind not in KINDS:
             raise ConfigError(f'search index kind {kind!r} is unknown; expected one of {KINDS}')
         if storage not in STORAGES:
             raise ConfigError(f'index storage {storage!r} is unknown; expected one of {STORAGES}')
+        if retrain_growth is not None and not (
+                isinstance(retrain_growth, (int, float)) and retrain_growth > 1):
+            raise ConfigError(f'retrain_growth must be None or > 1, got {retrain_growth!r}')
         self._dim = _positive_int('index dimension', dim)
-        self.kind = kind
-        self.storage = storage
+        self.kind, self.storage, self.retrain_growth = kind, storage, retrain_growth
         self.rerank = _positive_int('rerank', rerank)
         self.reduce_dim = _positive_int('reduce_dim', reduce_dim)
         self.pca_sample = _positive_int('pca_sample', pca_sample, 2)
-        self.hnsw_m = _positive_int('hnsw_m', hnsw_m, 2)
-        self.ef_construction = _positive_int('ef_construction', ef_construction)
-        self.ef_search = _positive_int('ef_search', ef_search)
+        self.nlist = None if nlist is None else _positive_int('nlist', nlist)
+        self.nprobe = _positive_int('nprobe', nprobe)
         threshold = auto_threshold if kind == 'auto' else train_size
         name = 'auto_threshold' if kind == 'auto' else 'train_size'
         self._switch_at = _positive_int(name, threshold, 2) if kind != 'flat' else None
-        if kind == 'flat' and storage == 'float16':
-            self._exact = faiss.IndexScalarQuantizer(
-                self._dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
-        else:
-            self._exact = faiss.IndexFlatL2(self._dim)
-        if retrain_growth is not None and not (isinstance(retrain_growth, (int, float))
-                                               and retrain_growth > 1):
-            raise ConfigError(f'retrain_growth must be None or > 1, got {retrain_growth!r}')
-        self.retrain_growth = retrain_growth
+        self._exact = (self._float16_store() if storage == 'float16'
+                       else faiss.IndexFlatL2(self._dim))
         self._approx: faiss.IndexRefine | None = None
         self._keep: tuple = ()  # Python owners of the faiss objects inside _approx
-        self._reduced_dim = 0
+        self._ivf: faiss.IndexIVFFlat | None = None
         self._trained_at = 0
+
+    def _float16_store(self) -> faiss.Index:
+        return faiss.IndexScalarQuantizer(
+            self._dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
 
     # -- properties -------------------------------------------------------------------------
     @property
@@ -206,9 +206,14 @@ class SearchIndex:
         """Whether searches currently go through the trained approximate index."""
         return self._approx is not None
 
+    @property
+    def cells(self) -> int:
+        """Inverted-file cell count, 0 while the index is exact."""
+        return int(self._ivf.nlist) if self._ivf is not None else 0
+
     def __repr__(self) -> str:
         """Summarise kind, size and state."""
-        state = 'approximate' if self.is_approximate else 'exact'
+        state = f'approximate, {self.cells} cells' if self.is_approximate else 'exact'
         return (f'SearchIndex(dim={self._dim}, kind={self.kind!r}, ntotal={self.ntotal}, '
                 f'{state}, storage={self.storage!r})')
 
@@ -221,11 +226,29 @@ class SearchIndex:
         if self._approx is not None:
             _faiss_call('add descriptors to the approximate index', lambda: self._approx.add(x))
             if self.retrain_growth and self.ntotal >= self.retrain_growth * self._trained_at:
-                self._retrain()
+                self._build(np.zeros((0, self._dim), np.float32), None)
         elif self._switch_at is not None and self.ntotal + x.shape[0] >= self._switch_at:
-            self._train_with(x)
+            self._build(x, None)
         else:
             _faiss_call('add descriptors to the flat index', lambda: self._exact.add(x))
+
+    def train(self, sample: Any | None = None) -> None:
+        """Switch to the approximate index now, fitting its PCA on ``sample`` (n, dim).
+
+        Without ``sample``, an evenly spaced sample of the stored entries is used. Entries
+        already stored are indexed; later :meth:`add` calls go straight to the trained index.
+        Normally unnecessary: ``auto``/``approx`` indexes train themselves on reaching their
+        threshold; this lets a caller that adds in chunks train on a sample of the whole map.
+        The PCA uses ``pca_sample`` evenly spaced rows of the sample; k-means uses all of it
+        (or the stored entries, if more), which also sets the automatic ``nlist``.
+        """
+        if self.kind == 'flat':
+            raise ConfigError("a 'flat' SearchIndex has nothing to train; use kind='approx'")
+        if self._approx is not None:
+            raise ConfigError('this SearchIndex is already trained')
+        if sample is not None:
+            sample = as_descriptor_matrix(sample, self._dim, 'training sample')
+        self._build(np.zeros((0, self._dim), np.float32), sample)
 
     def vectors(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """Return stored entries ``start:stop`` as float32 (decoded when stored as float16)."""
@@ -236,24 +259,13 @@ class SearchIndex:
         return _faiss_call('read stored vectors',
                            lambda: self._exact.reconstruct_n(start, stop - start))
 
-    def _chunk_rows(self) -> int:
-        return max(1, _CHUNK_BYTES // (4 * self._dim))
-
-    def train(self, sample: Any | None = None) -> None:
-        """Switch to the approximate index now, fitting its PCA on ``sample`` (n, dim).
-
-        Without ``sample``, an evenly spaced sample of the stored entries is used. Entries
-        already stored are indexed; later :meth:`add` calls go straight to the trained index.
-        Normally unnecessary: ``auto``/``approx`` indexes train themselves on reaching their
-        threshold; this lets a caller that adds in chunks train on a sample of the whole map.
-        """
-        if self.kind == 'flat':
-            raise ConfigError("a 'flat' SearchIndex has nothing to train; use kind='approx'")
-        if self._approx is not None:
-            raise ConfigError('this SearchIndex is already trained')
-        if sample is not None:
-            sample = as_descriptor_matrix(sample, self._dim, 'training sample')
-        self._train_with(np.zeros((0, self._dim), np.float32), sample)
+    def _chunks(self, new: np.ndarray):
+        """Yield the stored entries, then ``new``, in chunks of about _CHUNK_BYTES."""
+        step = max(1, _CHUNK_BYTES // (4 * self._dim))
+        for start in range(0, self.ntotal, step):
+            yield self.vectors(start, start + step), False
+        for start in range(0, new.shape[0], step):
+            yield new[start:start + step], True
 
     def _pca_sample(self, new: np.ndarray) -> np.ndarray:
         """Evenly spaced entries over the stored ones followed by ``new``."""
@@ -266,56 +278,48 @@ class SearchIndex:
                if old_ids.size else np.zeros((0, self._dim), np.float32))
         return np.concatenate([old, new[ids[ids >= n_old] - n_old]])
 
-    def _train_with(self, new: np.ndarray, sample: np.ndarray | None = None) -> None:
-        """Fit the PCA, then index the stored + ``new`` entries with HNSW + exact re-ranking."""
-        base, parts = self._untrained_base(self._pca_sample(new) if sample is None else sample)
-        exact = self._exact
-        if self.storage == 'float16':
-            exact = faiss.IndexScalarQuantizer(
-                self._dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_L2)
-        step = self._chunk_rows()
-        for start in range(0, self.ntotal, step):
-            chunk = self.vectors(start, start + step)
-            _faiss_call('build the approximate index', lambda: base.add(chunk))
-            if exact is not self._exact:
-                _faiss_call('store full vectors', lambda: exact.add(chunk))
-        for start in range(0, new.shape[0], step):
-            chunk = new[start:start + step]
-            _faiss_call('build the approximate index', lambda: base.add(chunk))
-            _faiss_call('store full vectors', lambda: exact.add(chunk))
-        self._install(base, parts, exact)
-
-    def _retrain(self) -> None:
-        """Refit the PCA on the entries stored now and rebuild the graph over all of them."""
-        LOG.info('retraining the approximate index at %d entries', self.ntotal)
-        base, parts = self._untrained_base(self._pca_sample(np.zeros((0, self._dim), np.float32)))
-        step = self._chunk_rows()
-        for start in range(0, self.ntotal, step):
-            chunk = self.vectors(start, start + step)
-            _faiss_call('rebuild the approximate index', lambda: base.add(chunk))
-        self._install(base, parts, self._exact)
-
-    def _install(self, base: faiss.Index, parts: tuple, exact: faiss.Index) -> None:
-        self._approx = _faiss_call('build the re-ranking index',
-                                   lambda: faiss.IndexRefine(base, exact))
-        self._keep = (*parts, base, exact)
-        self._exact = exact
-        self._reduced_dim = parts[1].d
-        self._trained_at = self.ntotal
-
-    def _untrained_base(self, sample: np.ndarray) -> tuple[faiss.Index, tuple]:
-        """Fit the PCA on ``sample``; return an empty PCA + HNSW index and its parts."""
+    def _build(self, new: np.ndarray, sample: np.ndarray | None) -> None:
+        """(Re)fit PCA + k-means and index the stored entries followed by ``new``."""
+        if sample is None:
+            sample = self._pca_sample(new)
         if sample.shape[0] < 2:
-            raise DatasetError(
-                f'cannot train the approximate index on {sample.shape[0]} descriptor(s); '
-                f'it needs at least 2')
-        mean, comps = fit_pca(sample, min(self.reduce_dim, sample.shape[0] - 1))
-        LOG.info('training the approximate index: PCA %d -> %d dims from %d samples',
-                 self._dim, comps.shape[0], sample.shape[0])
+            raise DatasetError(f'cannot train the approximate index on {sample.shape[0]} '
+                               f'descriptor(s); it needs at least 2')
+        rows = np.unique(np.linspace(0, len(sample) - 1, min(len(sample), self.pca_sample))
+                         .round().astype(np.int64))
+        mean, comps = fit_pca(sample[rows], min(self.reduce_dim, len(rows) - 1), PCA_SEED)
         transform = _linear_transform(mean, comps)
-        hnsw = faiss.IndexHNSWFlat(comps.shape[0], self.hnsw_m, faiss.METRIC_L2)
-        hnsw.hnsw.efConstruction = self.ef_construction
-        return faiss.IndexPreTransform(transform, hnsw), (transform, hnsw)
+        reduced = []
+        for chunk, is_new in self._chunks(new):
+            reduced.append(_faiss_call('project descriptors', lambda: transform.apply(chunk)))
+            if is_new:
+                _faiss_call('store full vectors', lambda: self._exact.add(chunk))
+        reduced = np.concatenate(reduced) if reduced else np.zeros((0, len(comps)), np.float32)
+        # k-means on whichever is larger: the entries indexed now or the given sample.
+        ivf = self._fit_ivf(reduced if len(reduced) >= len(sample) else transform.apply(sample))
+        _faiss_call('fill the inverted file', lambda: ivf.add(reduced))
+        base = faiss.IndexPreTransform(transform, ivf)
+        self._approx = _faiss_call('build the re-ranking index',
+                                   lambda: faiss.IndexRefine(base, self._exact))
+        self._keep, self._ivf = (transform, ivf, base), ivf
+        self._trained_at = self.ntotal
+        LOG.info('approximate index trained on %d entries: PCA %d -> %d dims from %d '
+                 'samples, %d cells', self.ntotal, self._dim, comps.shape[0],
+                 sample.shape[0], ivf.nlist)
+
+    def _fit_ivf(self, reduced: np.ndarray) -> faiss.IndexIVFFlat:
+        """Return an empty inverted file whose k-means cells are fitted on ``reduced``."""
+        n, dim = reduced.shape
+        nlist = self.nlist or max(1, min(int(4 * math.sqrt(n)), n // 39))
+        if nlist > n:
+            raise ConfigError(f'nlist={nlist} cells need at least as many training '
+                              f'descriptors; only {n} are available')
+        quantizer = faiss.IndexFlatL2(dim)
+        ivf = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
+        ivf.cp.seed = KMEANS_SEED
+        ivf.cp.max_points_per_centroid = 256
+        _faiss_call('train the inverted file', lambda: ivf.train(reduced))
+        return ivf
 
     # -- searching --------------------------------------------------------------------------
     def search(self, queries: Any, k: int, max_entry: int | None = None,
@@ -340,7 +344,7 @@ class SearchIndex:
         if limit <= 0 or q.shape[0] == 0:
             return (np.full((q.shape[0], k), np.inf, np.float32),
                     np.full((q.shape[0], k), -1, np.int64))
-        sel = faiss.IDSelectorRange(0, limit) if limit < self.ntotal else None
+        sel = faiss.IDSelectorRange(0, limit, True) if limit < self.ntotal else None
         use_approx = self._approx is not None and not exact
         params = self._approx_params(k, limit, sel) if use_approx else None
         index = self._approx if params is not None else self._exact
@@ -355,19 +359,19 @@ class SearchIndex:
                        ) -> faiss.SearchParameters | None:
         """Return search parameters for the approximate index, or None where exact is cheaper.
 
-        A selector hides entries from the graph walk's results, not from the walk, so the
-        walk's breadth ``efSearch`` grows with the hidden fraction; when that walk would cost
-        more than scanning the admissible prefix exactly, the exact scan is used instead.
+        Hidden entries still occupy the visited cells, so ``nprobe`` grows with the hidden
+        fraction; once that reaches every cell (or few entries remain) the exact store is
+        scanned instead.
         """
         shortlist = max(self.rerank, k)
-        ef = -(-max(self.ef_search, shortlist) * self.ntotal // limit)
-        walk_cost = ef * self.hnsw_m * self._reduced_dim
-        if limit <= 4 * shortlist or limit * self._dim <= walk_cost:
+        nlist = self.cells
+        nprobe = -(-self.nprobe * self.ntotal // limit)
+        if limit <= 4 * shortlist or nprobe >= nlist:
             return None
         # Passed as keywords so that faiss' wrappers keep the sub-objects alive.
         extra = {'sel': sel} if sel is not None else {}
-        hnsw_params = faiss.SearchParametersHNSW(efSearch=ef, **extra)
-        pre = faiss.SearchParametersPreTransform(index_params=hnsw_params)
+        ivf_params = faiss.SearchParametersIVF(nprobe=nprobe, **extra)
+        pre = faiss.SearchParametersPreTransform(index_params=ivf_params)
         # IndexRefine truncates k * k_factor to an integer: the 0.5 keeps exactly `shortlist`.
         return faiss.IndexRefineSearchParameters(
             k_factor=(shortlist + 0.5) / k, base_index_params=pre)

@@ -425,8 +425,11 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         rclpy.try_shutdown()
         return 0
+    # One executor thread is enough: callbacks only decode and store, the worker thread runs
+    # the model, and rclpy's single-threaded executor takes messages several times faster.
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    code = 0
     try:
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -436,10 +439,11 @@ def main(args: list[str] | None = None) -> int:
             node.close()
         except (VdnaPrError, OSError) as err:
             print(f'[vpr_node] error while shutting down: {err}', file=sys.stderr)
+            code = 1
         executor.shutdown(timeout_sec=5.0)
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return code
 
 
 if __name__ == '__main__':

@@ -134,7 +134,10 @@ class MiningCache:
             d_pos = torch.linalg.vector_norm(desc[torch.from_numpy(lookup[pos])] - dq[i],
                                              dim=1).numpy()
             best = int(np.argmin(d_pos))
-            picks = order[i, :min(n_neg, n_valid[i])]
+            top = max(n_neg, cfg.negatives_from_top)
+            picks = order[i, :min(top, n_valid[i])]
+            if picks.size > n_neg:
+                picks = np.sort(self.rng.choice(picks, n_neg, replace=False))
             if picks.size < n_neg:  # too few valid negatives: repeat the hardest ones
                 picks = np.resize(picks, n_neg)
             rows.append(i)

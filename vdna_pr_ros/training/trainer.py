@@ -32,6 +32,7 @@ from vdna_pr_ros.training.labels import TripletLabels
 from vdna_pr_ros.training.mining import MiningCache
 from vdna_pr_ros.training.windows import WindowSet
 from vdna_pr_ros.vdna.calibration import Calibration
+from vdna_pr_ros.vdna.distances import emd_per_neuron
 from vdna_pr_ros.vdna.histogram import normalise
 
 LOG = logging.getLogger(__name__)
@@ -55,7 +56,8 @@ class TrainResult:
         return self.stop_reason.startswith('non-finite')
 
 
-def _check_cfg(cfg: TrainConfig) -> None:
+def check_train_config(cfg: TrainConfig) -> None:
+    """Reject train settings the trainer cannot use, before any work is done."""
     if cfg.loss_on not in ('head', 'codes'):
         raise ConfigError(f'train.loss_on {cfg.loss_on!r}: expected head or codes')
     if cfg.select_by not in ('head', 'codes'):
@@ -73,7 +75,7 @@ class Trainer:
     def __init__(self, train: WindowSet, labels: TripletLabels, val: WindowSet | None,
                  calibration: Calibration, enc_cfg: EncoderConfig, cfg: TrainConfig,
                  training_data: dict | None = None, progress: bool = True) -> None:
-        _check_cfg(cfg)
+        check_train_config(cfg)
         if train.n_neurons != calibration.n_neurons or train.bins != calibration.bins:
             raise ConfigError(f'caches hold {train.n_neurons} neurons x {train.bins} bins, the '
                               f'calibration {calibration.n_neurons} x {calibration.bins}')
@@ -178,6 +180,45 @@ class Trainer:
         self.optim.step()
         return per_triplet.detach().numpy().astype(np.float64)
 
+    def pretrain(self, steps: int) -> float:
+        """Regress E's code distances onto the exact EMD between the same neuron's histograms.
+
+        Each step pairs window histograms of one neuron, half with a positive (the same place
+        in another traverse: small distances), half with a random window. Both distances are
+        divided by their batch mean, so only the geometry is fitted (a free scale would let
+        every code collapse onto one point). Starting triplet training from E with the EMD
+        geometry gives hard-negative mining a meaningful first cache.
+        """
+        cfg, labels = self.cfg, self.labels
+        rng = np.random.default_rng([cfg.seed, 0])
+        gen = torch.Generator().manual_seed(cfg.seed * 100003)
+        optim = torch.optim.AdamW(self.encoder.parameters(), lr=cfg.lr,
+                                  weight_decay=cfg.weight_decay)
+        half = max(1, cfg.pretrain_pairs // 2)
+        losses = []
+        self.encoder.train()
+        for _ in tqdm(range(steps), desc='EMD pretraining', leave=False,
+                      disable=not self.progress):
+            a = rng.choice(labels.queries, 2 * half)
+            pos = np.array([rng.choice(labels.positives[int(q)]) for q in a[:half]])
+            b = np.concatenate([pos, rng.integers(0, len(self.train_set), half)])
+            neurons = self._neurons(cfg.neurons_per_step, gen)
+            hist = normalise(self.train_set.counts(np.concatenate([a, b]), neurons))
+            ha, hb = hist[:2 * half], hist[2 * half:]
+            emd = emd_per_neuron(ha, hb)
+            codes = self.encoder(torch.cat([ha, hb]))
+            dist = torch.linalg.vector_norm(codes[:2 * half] - codes[2 * half:], dim=-1)
+            ratio = dist / dist.mean().clamp_min(1e-8) - emd / emd.mean().clamp_min(1e-8)
+            loss = (ratio ** 2).mean()
+            if not torch.isfinite(loss):
+                raise TrainingError('non-finite loss during EMD pretraining; lower train.lr')
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            losses.append(float(loss.detach()))
+        self.encoder.eval()
+        return float(np.mean(losses[-20:])) if losses else float('nan')
+
     def _mining_describe(self, gen: torch.Generator):
         neurons = self._neurons(self.cfg.mining_neurons, gen)
         kind = self.cfg.loss_on
@@ -227,10 +268,12 @@ class Trainer:
             LOG.info('resumed %s at epoch %d', last, self.epoch)
         started = time.monotonic()
         if not self.history:
-            entry = {'epoch': 0, 'loss': None, **self.validate(), 'seconds': 0.0}
+            pre = self.pretrain(self.cfg.pretrain_steps) if self.cfg.pretrain_steps else None
+            entry = {'epoch': 0, 'loss': None, 'pretrain_loss': pre, **self.validate(),
+                     'seconds': round(time.monotonic() - started, 1)}
             self.history.append(entry)
             self.best = entry.get(f'{self.cfg.select_by}_r1', -1.0)
-            LOG.info('epoch 0 (untrained): %s', _fmt(entry))
+            LOG.info('epoch 0 (before triplet training): %s', _fmt(entry))
             self._save(best)
         reason = ''
         while self.epoch < self.cfg.epochs and not reason:
