@@ -1,4 +1,5 @@
-"""Benchmark the VDNA engine side by side in one run (issue 'Foundation').
+"""
+Benchmark the VDNA engine side by side in one run (issue 'Foundation').
 
 Prints, for DINOv2 ViT-B/14 at 224 px (random weights in the official layout: timing only) and
 for the shared MobileNetV2 (real weights):

@@ -15,7 +15,7 @@ def require_shared(*parts: str) -> Path:
     """Return ``../shared/<parts>``; skip (or fail with VDNA_PR_REQUIRE_SHARED=1) if missing."""
     path = SHARED.joinpath(*parts)
     if not path.exists():
-        msg = f'needs {path} (the project\'s ../shared data folder), which is not here'
+        msg = f"needs {path} (the project's ../shared data folder), which is not here"
         if os.environ.get('VDNA_PR_REQUIRE_SHARED') == '1':
             pytest.fail(msg + ' and VDNA_PR_REQUIRE_SHARED=1')
         pytest.skip(msg)
@@ -24,11 +24,11 @@ def require_shared(*parts: str) -> Path:
 
 @pytest.fixture
 def shared_dir() -> Path:
-    """The ../shared folder."""
+    """Return the ../shared folder."""
     return require_shared()
 
 
 @pytest.fixture
 def mobilenet_path() -> Path:
-    """The real pretrained MobileNetV2 ONNX model."""
+    """Return the real pretrained MobileNetV2 ONNX model."""
     return require_shared('models', 'mobilenet_v2_1.0_224.onnx')

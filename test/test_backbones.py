@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from conftest import require_shared
 import numpy as np
 import pytest
 
@@ -10,8 +11,6 @@ from vdna_pr_ros.backbones.onnx_backbone import MOBILENET_V2_LAYERS
 from vdna_pr_ros.config import BackboneConfig
 from vdna_pr_ros.errors import BackboneError
 from vdna_pr_ros.io.images import read_image_file
-
-from conftest import require_shared
 
 
 def test_mobilenet_default_layers_are_the_last_eleven_relu6(mobilenet_path):

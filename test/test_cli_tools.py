@@ -6,15 +6,16 @@ import json
 from pathlib import Path
 import shutil
 
+from conftest import require_shared
 import numpy as np
 import pytest
 import torch
 
-from conftest import require_shared
 from vdna_pr_ros.cli import calibrate as calibrate_cli
 from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.cli import vdna as vdna_cli
+from vdna_pr_ros.cli.common import config_from_args
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.features import FrameEncoder, TraverseFeatures
@@ -24,7 +25,6 @@ from vdna_pr_ros.methods import build_method
 from vdna_pr_ros.pipeline import calibration_for, load_backbone, SourceSpec, traverse_features
 from vdna_pr_ros.vdna.calibration import Calibration
 from vdna_pr_ros.vdna.store import VdnaSet
-from vdna_pr_ros.cli.common import config_from_args
 
 TINY = ['--backbone', 'tiny-random', '--bins', '16', '--batch-size', '4']
 
@@ -60,7 +60,7 @@ def test_calibrate_and_vdna_cli(tmp_path, capsys):
 def test_bad_inputs_print_errors(tmp_path, capsys):
     assert calibrate_cli.main(TINY + ['--images-source', str(tmp_path / 'nope'),
                                       '--out', str(tmp_path / 'c.pt')]) == 1
-    assert "does not exist" in capsys.readouterr().err
+    assert 'does not exist' in capsys.readouterr().err
     empty = tmp_path / 'empty'
     empty.mkdir()
     (empty / 'broken.jpg').write_bytes(b'\xff\xd8 not a jpeg')

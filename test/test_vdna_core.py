@@ -9,7 +9,7 @@ import torch
 from vdna_pr_ros.artefacts import save_artefact
 from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.errors import ActivationError, ArtefactFormatError, IncompatibleArtefactError
-from vdna_pr_ros.vdna.calibration import Calibration, calibrate
+from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 from vdna_pr_ros.vdna.distances import emd, emd_matrix, emd_per_neuron
 from vdna_pr_ros.vdna.histogram import Binner, histc_reference, normalise
 from vdna_pr_ros.vdna.quantiles import quantile_codes, quantile_emd

@@ -1,4 +1,5 @@
-"""Versioned, atomically written artefacts (calibrations, VDNAs, checkpoints, maps, caches).
+"""
+Versioned, atomically written artefacts (calibrations, VDNAs, checkpoints, maps, caches).
 
 Every artefact is one file holding a ``meta`` dict with ``kind`` and ``format_version`` plus
 whatever its owner needs to check compatibility. Writes go to a temporary file in the same

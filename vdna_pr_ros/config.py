@@ -1,4 +1,5 @@
-"""One configuration schema, shared by YAML files, CLI options and ROS node parameters.
+"""
+One configuration schema, shared by YAML files, CLI options and ROS node parameters.
 
 Every section is a flat dataclass of scalars and lists so that it maps one-to-one onto ROS
 parameters (``section.field``) and onto YAML (``section: {field: value}``).
@@ -216,7 +217,7 @@ class Config:
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
-    map: MapConfig = field(default_factory=MapConfig)
+    maps: MapConfig = field(default_factory=MapConfig)
     node: NodeConfig = field(default_factory=NodeConfig)
 
 

@@ -1,4 +1,5 @@
-"""Score a method: map windows vs query windows, ground truth, Recall@N, PR, plots.
+"""
+Score a method: map windows vs query windows, ground truth, Recall@N, PR, plots.
 
 Windows are identified by their last frame: query window ``i`` ends at query frame
 ``i + Lq - 1`` and map window ``j`` at map frame ``j + Lm - 1``; frame-level ground truth is
@@ -59,7 +60,7 @@ class GroundTruthSpec:
         """Frame-level ground truth that needs only the frame counts (not poses)."""
         if self.radius_m is not None:
             raise ConfigError('--radius-m is not supported with a saved --map yet; evaluate '
-                              'with --map-source so that both traverses\' poses are read')
+                              "with --map-source so that both traverses' poses are read")
         if self.npy:
             return gt_from_vprbench_npy(self.npy, num_queries=nq, num_map=nm)
         if self.csv:
@@ -90,8 +91,8 @@ def evaluate_method(method: Method, map_feats: TraverseFeatures, query_feats: Tr
     gt = window_gt(gt_spec.frame_gt(map_feats, query_feats), len(map_feats), len(query_feats),
                    map_len, query_len)
     n_map_windows = len(map_feats) - map_len + 1
-    recall, pr = evaluate_ranking(ranked, distances, gt, [n for n in RECALL_VALUES
-                                                         if n <= n_map_windows])
+    ns = [n for n in RECALL_VALUES if n <= n_map_windows]
+    recall, pr = evaluate_ranking(ranked, distances, gt, ns)
     results = make_results(
         method=method.name, dataset=dataset, map_source=map_feats.meta.get('source', ''),
         query_source=query_feats.meta.get('source', ''), recall=recall, pr=pr,
@@ -103,8 +104,8 @@ def evaluate_method(method: Method, map_feats: TraverseFeatures, query_feats: Tr
     return results, gt
 
 
-def write_plots(results: dict, gt: GroundTruth, map_feats: TraverseFeatures, query_feats: TraverseFeatures,
-                out_dir: str | Path) -> list[Path]:
+def write_plots(results: dict, gt: GroundTruth, map_feats: TraverseFeatures,
+                query_feats: TraverseFeatures, out_dir: str | Path) -> list[Path]:
     """Recall@N curve, PR curve and a strip of successes/failures as PNGs."""
     out_dir = Path(out_dir)
     label = results['method']

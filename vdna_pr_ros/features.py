@@ -1,4 +1,5 @@
-"""Per-frame features of a traverse: one backbone pass feeds every method and the trainer.
+"""
+Per-frame features of a traverse: one backbone pass feeds every method and the trainer.
 
 A :class:`TraverseFeatures` holds, for each frame in order, its per-neuron histogram counts
 (the VDNA building block), per-neuron mean activations (global average pooling), optionally the

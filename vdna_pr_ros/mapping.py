@@ -1,4 +1,5 @@
-"""Build reference maps: source -> backbone -> sliding-window VDNA -> descriptor -> map file.
+"""
+Build reference maps: source -> backbone -> sliding-window VDNA -> descriptor -> map file.
 
 A map records, in ``descriptor_config``, everything needed to compute comparable descriptors
 later (the node reads it back): the backbone config and id, the calibration (ranges included,
@@ -30,7 +31,7 @@ COMPAT_KEYS = ('method', 'selection', 'quantiles', 'checkpoint_id', 'backbone_id
 
 def descriptor_config(cfg: Config, backbone: Backbone, calib: Calibration, method: Method,
                       seq_len: int) -> dict:
-    """The map's record of how its descriptors were made (compatibility + reconstruction)."""
+    """Return the map's record of how its descriptors were made (compatibility, rebuild)."""
     desc = method.describe()
     return {
         **desc,
@@ -49,17 +50,17 @@ def descriptor_config(cfg: Config, backbone: Backbone, calib: Calibration, metho
 
 
 def compat_subset(config: dict) -> dict:
-    """The comparable keys of a descriptor config (what a map is checked against)."""
+    """Return the comparable keys of a descriptor config (what a map is checked against)."""
     return {key: config[key] for key in COMPAT_KEYS if key in config}
 
 
 def map_backbone_config(db: MapDatabase) -> BackboneConfig:
-    """The backbone config the map was built with."""
+    """Return the backbone config the map was built with."""
     return BackboneConfig(**db.descriptor_config['backbone'])
 
 
 def map_descriptor_config(db: MapDatabase) -> DescriptorConfig:
-    """The descriptor (method) config the map was built with."""
+    """Return the descriptor (method) config the map was built with."""
     return DescriptorConfig(**db.descriptor_config['descriptor'])
 
 

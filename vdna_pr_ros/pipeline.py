@@ -1,4 +1,5 @@
-"""Glue shared by the tools: sources -> backbone -> calibration -> cached per-frame features.
+"""
+Glue shared by the tools: sources -> backbone -> calibration -> cached per-frame features.
 
 Every offline tool (calibrate, map, eval, train, bench) goes through these few functions, so a
 traverse is read and run through the backbone once and the same code path serves bags and
@@ -42,7 +43,7 @@ class SourceSpec:
     pose_topic: str | None = None
     period_s: float = 0.0
 
-    def open(self) -> FrameSource:
+    def open_frames(self) -> FrameSource:
         """Open the source with its selection."""
         return open_source(self.path, topic=self.topic, start_s=self.start_s,
                            stop_s=self.stop_s, every_n=self.every_n,
@@ -74,7 +75,8 @@ def load_backbone(cfg: Config) -> Backbone:
 
 
 def calibration_for(cfg: Config, backbone: Backbone, fallback: SourceSpec | None) -> Calibration:
-    """Load ``cfg.vdna.calibration``, or calibrate on ``fallback`` (domain calibration).
+    """
+    Load ``cfg.vdna.calibration``, or calibrate on ``fallback`` (domain calibration).
 
     A loaded calibration is checked against the backbone; its bin count wins over
     ``cfg.vdna.bins`` only when they agree (otherwise histograms would not be comparable).
@@ -89,7 +91,7 @@ def calibration_for(cfg: Config, backbone: Backbone, fallback: SourceSpec | None
     if fallback is None:
         raise ArtefactFormatError('no calibration given (vdna.calibration / --calibration) and '
                                   'no traverse to calibrate on')
-    source = fallback.open()
+    source = fallback.open_frames()
     calib = calibrate(backbone, batched_images(source, cfg.backbone.batch_size), cfg.vdna.bins,
                       cfg.vdna.range_scale, source=f'domain calibration on {fallback.path}')
     logger.info('calibrated %d neurons on %d images of %s', calib.n_neurons, calib.n_images,
@@ -115,7 +117,7 @@ def traverse_features(spec: SourceSpec, encoder: FrameEncoder, batch_size: int =
             return feats
         except ArtefactFormatError as err:
             logger.warning('ignoring unreadable feature cache %s: %s', folder, err)
-    source = spec.open()
+    source = spec.open_frames()
     try:
         total = len(source)
     except TypeError:

@@ -1,4 +1,5 @@
-"""Test-time neuron selection by name: ``all``, one layer, a layer range, or layer names.
+"""
+Test-time neuron selection by name: ``all``, one layer, a layer range, or layer names.
 
 Layer numbers are 1-based positions in the backbone's layer list, as in the paper
 (VDNA-PR_12 = the 12th layer of ViT-B; VDNA-PR_9:12 = layers 9 to 12 inclusive).
@@ -54,7 +55,7 @@ def selected_layers(spec: str, layer_names: Sequence[str]) -> list[str]:
 
 def select_neurons(spec: str, layer_names: Sequence[str],
                    neurons_per_layer: Sequence[int]) -> torch.Tensor:
-    """Indices into the concatenated neuron axis of the layers ``spec`` selects."""
+    """Return indices into the concatenated neuron axis of the layers ``spec`` selects."""
     names = set(selected_layers(spec, layer_names))
     parts, start = [], 0
     for name, count in zip(layer_names, neurons_per_layer):

@@ -1,4 +1,5 @@
-"""Backbones behind one factory: ``build_backbone(BackboneConfig)``.
+"""
+Backbones behind one factory: ``build_backbone(BackboneConfig)``.
 
 Kinds: ``onnx`` (any ONNX graph; the shared MobileNetV2), ``dinov2`` (HF folder / hub id or the
 official facebookresearch .pth), ``tiny-random`` (tests only).

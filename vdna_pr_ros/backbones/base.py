@@ -1,4 +1,5 @@
-"""The one small interface every backbone implements.
+"""
+The one small interface every backbone implements.
 
 A backbone takes a batch of RGB uint8 images (H x W x 3 numpy arrays, any size), owns its
 preprocessing, and returns the activations of its named layers, one float32 tensor per layer

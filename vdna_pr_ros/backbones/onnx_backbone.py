@@ -1,4 +1,5 @@
-"""Any ONNX graph as a backbone: named intermediate tensors are read as layers.
+"""
+Any ONNX graph as a backbone: named intermediate tensors are read as layers.
 
 Conv feature maps (batch, channels, H, W) give neurons = channels and positions = H x W;
 token tensors (batch, tokens, dim) are transposed so that neurons = dim.
@@ -17,7 +18,8 @@ import torch
 from vdna_pr_ros.backbones.base import Backbone, check_images
 from vdna_pr_ros.errors import BackboneError
 
-#: Declared preprocessings: name -> (scale, offset, mean, std), applied as ((x*scale+offset)-mean)/std.
+#: Declared preprocessings: name -> (scale, offset, mean, std);
+#: applied as ((x * scale + offset) - mean) / std.
 PREPROCESSINGS = {
     # MobileNetV2 (TF-slim): RGB scaled to [-1, 1], no mean/std.
     'minus_one_one': (1 / 127.5, -1.0, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)),
@@ -55,8 +57,9 @@ class OnnxBackbone(Backbone):
         path = Path(weights)
         if not weights or not path.is_file():
             raise BackboneError(
-                f'ONNX model {weights!r} does not exist; pass --backbone onnx:<path/to/model.onnx> '
-                '(the shared MobileNetV2 is ../shared/models/mobilenet_v2_1.0_224.onnx)')
+                f'ONNX model {weights!r} does not exist; pass --backbone '
+                'onnx:<path/to/model.onnx> (the shared MobileNetV2 is '
+                '../shared/models/mobilenet_v2_1.0_224.onnx)')
         if preprocessing not in PREPROCESSINGS:
             raise BackboneError(
                 f'unknown preprocessing {preprocessing!r}; choose one of {sorted(PREPROCESSINGS)}')

@@ -75,7 +75,7 @@ def add_source_options(parser: argparse.ArgumentParser, prefix: str, what: str) 
 
 
 def source_from_args(args: argparse.Namespace, prefix: str) -> SourceSpec | None:
-    """The :class:`SourceSpec` given by ``--<prefix>-*`` options, or None."""
+    """Return the :class:`SourceSpec` given by ``--<prefix>-*`` options, or None."""
     get = lambda name: getattr(args, f'{prefix}_{name}')  # noqa: E731
     if not get('source'):
         return None

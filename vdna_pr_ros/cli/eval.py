@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,

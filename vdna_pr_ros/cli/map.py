@@ -41,7 +41,7 @@ def command(args: argparse.Namespace) -> int:
     notes = f'domain calibration on the map traverse {spec.path}' if domain else \
         f'calibration {cfg.vdna.calibration}'
     db = build_map(feats, method, descriptor_config(cfg, backbone, calib, method, seq_len),
-                   seq_len, args.every_n_windows or cfg.map.every_n, notes)
+                   seq_len, args.every_n_windows or cfg.maps.every_n, notes)
     db.save(args.out)
     print(f'map {db.map_id}: {len(db)} entries, dim {db.dim}, L={seq_len}, method '
           f'{method.name}, poses {"yes" if db.has_poses else "no"}; {notes}')

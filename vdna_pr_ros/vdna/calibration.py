@@ -1,4 +1,5 @@
-"""Per-neuron activation ranges: the frame of reference every histogram is binned in.
+"""
+Per-neuron activation ranges: the frame of reference every histogram is binned in.
 
 Histograms are only comparable when binned with the same calibration, so every artefact that
 holds histograms or descriptors records :attr:`Calibration.calibration_id` and checks it.
@@ -100,7 +101,8 @@ def check_finite(layers: Sequence[torch.Tensor], names: Sequence[str]) -> None:
 
 
 def expand_range(mins: torch.Tensor, maxs: torch.Tensor, scale: float):
-    """Widen [min, max] by ``scale`` about its midpoint.
+    """
+    Widen [min, max] by ``scale`` about its midpoint.
 
     Scaling min and max themselves by 1.2 (the literal VDNA convention) would shrink the range
     when min > 0; widening about the midpoint gives the same 20 % head-room on both sides.

@@ -1,4 +1,5 @@
-"""Exact 1-D earth mover's distance between normalised histograms (the original VDNA metric).
+"""
+Exact 1-D earth mover's distance between normalised histograms (the original VDNA metric).
 
 For 1-D distributions on the same bins, EMD is the L1 distance between their CDFs times the bin
 width. Bins span the calibrated range normalised to [-1, 1], so the bin width is 2 / bins.
@@ -28,7 +29,8 @@ def emd(a: torch.Tensor, b: torch.Tensor, neurons: torch.Tensor | None = None) -
 
 def emd_matrix(queries: torch.Tensor, refs: torch.Tensor, neurons: torch.Tensor | None = None,
                chunk: int = 16) -> torch.Tensor:
-    """(q, r) mean-EMD matrix between (q, N, B) and (r, N, B) histograms, chunked over queries.
+    """
+    (q, r) mean-EMD matrix between (q, N, B) and (r, N, B) histograms, chunked over queries.
 
     Uses CDFs once: EMD = mean over neurons of ||cdf_q - cdf_r||_1 * 2 / bins.
     """

@@ -1,4 +1,5 @@
-"""Per-frame histogram binning, vectorised over every neuron of every layer at once.
+"""
+Per-frame histogram binning, vectorised over every neuron of every layer at once.
 
 One frame's counts are ``(neurons, bins)`` small integers (at most the number of positions of
 the neuron's layer), stored as uint8 when every layer has < 256 positions, else uint16.
@@ -45,7 +46,8 @@ class Binner:
                           for a in layers])
 
     def bin_batch(self, layers: Sequence[torch.Tensor], check: bool = True) -> torch.Tensor:
-        """Return (batch, neurons, bins) counts for per-layer (batch, neurons_l, positions_l).
+        """
+        Return (batch, neurons, bins) counts for per-layer (batch, neurons_l, positions_l).
 
         The bin index is ``(x - lo) * bins / (hi - lo)`` truncated, the same float32 arithmetic
         as ``torch.histc``, so counts are identical to a per-neuron histc loop. Every position
@@ -97,7 +99,8 @@ def normalise(counts: torch.Tensor) -> torch.Tensor:
 
 
 def histc_reference(layers: Sequence[torch.Tensor], calibration: Calibration) -> torch.Tensor:
-    """Slow per-neuron ``torch.histc`` loop (what the original VDNA library does), for checks.
+    """
+    Slow per-neuron ``torch.histc`` loop (what the original VDNA library does), for checks.
 
     Values are clamped into [lo, hi] first so that both methods count every position.
     """

@@ -1,4 +1,5 @@
-"""Compiled binning kernel: one fused pass computes each activation's bin and counts it.
+"""
+Compiled binning kernel: one fused pass computes each activation's bin and counts it.
 
 The torch path in :mod:`.histogram` makes several full passes (subtract, scale, convert,
 offset, scatter) over every activation; for a fast backbone such as MobileNetV2 those passes
@@ -47,7 +48,8 @@ else:
 
 def bin_layers_compiled(layers, lo: np.ndarray, width: np.ndarray, bins: int,
                         dtype: np.dtype) -> tuple[np.ndarray, int]:
-    """Counts (batch, neurons, bins) of per-layer float32 activations, and the non-finite count.
+    """
+    Count per-layer float32 activations into (batch, neurons, bins) bins; count non-finite ones.
 
     Non-finite values are skipped and counted in the same pass, so checking for NaN/inf costs
     no extra pass over the activations.
@@ -58,7 +60,7 @@ def bin_layers_compiled(layers, lo: np.ndarray, width: np.ndarray, bins: int,
     for act in layers:
         stop = start + act.shape[1]
         bad += bin_layer(np.ascontiguousarray(act, dtype=np.float32), lo[start:stop],
-                  width[start:stop], bins, out, start)
+                         width[start:stop], bins, out, start)
         start = stop
     return out, bad
 

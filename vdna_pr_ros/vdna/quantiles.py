@@ -1,4 +1,5 @@
-"""Training-free quantile codes: each neuron's histogram summarised by k quantiles.
+"""
+Training-free quantile codes: each neuron's histogram summarised by k quantiles.
 
 The 1-D EMD equals the L1 distance between quantile functions, so the mean absolute difference of
 k evenly spaced quantiles approximates it and becomes exact as k grows. Quantiles are expressed in

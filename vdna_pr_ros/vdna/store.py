@@ -1,4 +1,5 @@
-"""Save/load window VDNAs compactly: summed integer counts plus their calibration metadata.
+"""
+Save/load window VDNAs compactly: summed integer counts plus their calibration metadata.
 
 Counts are stored, not normalised floats: a window's counts are small integers (at most L x
 positions), and normalising on load (:func:`vdna_pr_ros.vdna.histogram.normalise`) is exact.

@@ -1,4 +1,5 @@
-"""Streaming sliding-window VDNA: push a frame's counts, the oldest frame leaves.
+"""
+Streaming sliding-window VDNA: push a frame's counts, the oldest frame leaves.
 
 The running sum is updated by one add and one subtract per frame, so a push costs
 O(neurons x bins) whatever L is; memory is L compact per-frame count arrays plus one int32 sum.
@@ -57,7 +58,7 @@ class SlidingWindow:
         self._filled = 0
 
     def counts(self) -> torch.Tensor:
-        """Summed (neurons, bins) counts of the frames in the window."""
+        """Return the summed (neurons, bins) counts of the frames in the window."""
         return self._sum
 
     def vdna(self) -> torch.Tensor:
@@ -71,7 +72,8 @@ class SlidingWindow:
 
 
 def window_sums(frame_counts: torch.Tensor, seq_len: int) -> torch.Tensor:
-    """All windows' summed counts of an ordered (frames, neurons, bins) stack at once.
+    """
+    All windows' summed counts of an ordered (frames, neurons, bins) stack at once.
 
     Window ``i`` covers frames ``i .. i + seq_len - 1``; a cumulative sum makes every window
     one subtraction. Returns (frames - seq_len + 1, neurons, bins) int32.
