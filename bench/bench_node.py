@@ -38,7 +38,7 @@ from vdna_pr_ros.ros import replay  # noqa: E402
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION  # noqa: E402
 
 STAGES = ('decode', 'queue', 'backbone', 'binning', 'window', 'descriptor', 'search', 'add',
-          'publish', 'total')
+          'total')
 VDNA_STAGES = ('binning', 'window', 'descriptor', 'search')
 
 

@@ -65,8 +65,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help='descriptor dimensions, multiples of 4 (default: 3072,36864)')
     p.add_argument('--queries', type=int, default=200,
                    help='queries for agreement and approximate latency (default: 200)')
-    p.add_argument('--flat-queries', type=int, default=30,
-                   help='single queries timed on the flat index (default: 30)')
+    p.add_argument('--flat-queries', type=int, default=20,
+                   help='single queries timed on the flat index (default: 20)')
     p.add_argument('--k', type=int, default=5, help='neighbours per query (default: 5)')
     p.add_argument('--entries-per-place', type=int, default=10)
     p.add_argument('--entry-noise', type=float, default=0.3,
@@ -75,7 +75,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help='per-component noise of queries around their entry (default 0.3)')
     p.add_argument('--rerank', type=int, default=100)
     p.add_argument('--reduce-dim', type=int, default=128)
-    p.add_argument('--nprobe', type=int, default=32)
+    p.add_argument('--nprobe', type=int, default=64)
     p.add_argument('--storage', choices=('auto', 'float32', 'float16'), default='auto')
     p.add_argument('--max-f32-gib', type=float, default=4.0,
                    help='with --storage auto, use float16 above this many GiB (default 4)')
@@ -162,7 +162,7 @@ def exact_top1(index: SearchIndex, queries: np.ndarray) -> tuple[np.ndarray, np.
 def time_queries(index: SearchIndex, queries: np.ndarray, k: int, exact: bool,
                  count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Search one query at a time; return (latencies in ms, top-1 ids, top-1 distances)."""
-    for q in queries[:3]:
+    for q in queries[:2]:
         index.search(q[None], k, exact=exact)
     lat, ids, dists = [], [], []
     for q in queries[:count]:

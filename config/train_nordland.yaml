@@ -26,8 +26,10 @@ train:
   cache_dir: runs/cache
   calibration_every: 8
   out_dir: runs/train_nordland
-  epochs: 5
-  triplets_per_epoch: 1500
+  epochs: 8
+  triplets_per_epoch: 1000
+  pretrain_steps: 200   # EMD-geometry warm start of E (see vdna_pr_ros/training/trainer.py)
+  pretrain_pairs: 16
   lr: 0.001
   weight_decay: 0.01
   margin: 0.1
@@ -38,10 +40,12 @@ train:
   refresh_every: 1500
   positives_per_triplet: 1
   negatives_per_triplet: 5
+  negatives_from_top: 0   # 0 = the hardest (paper)
+  scale_invariant: true   # without it the hard triplets collapse every code (see README)
   batch_triplets: 8
   neurons_per_step: 128
   mining_neurons: 256
   val_neurons: 1024
   loss_on: head
   select_by: codes
-  max_minutes: 26
+  max_minutes: 25

@@ -52,6 +52,12 @@
       # Largest accepted image (width x height); bigger messages are rejected as 'huge'.
       # Range [1, 1e+09].
       max_image_pixels: 50000000
+      # Map search: flat (exact), approx (PCA + HNSW + exact re-ranking) or auto. One of:
+      # auto, flat, approx. [ro]
+      index: 'auto'
+      # With index auto: entries from which the approximate index is used (trained once).
+      # Range [2, 1e+09]. [ro]
+      index_approx_above: 5000
     backbone:
       # onnx (any ONNX graph), dinov2 (HF dir / hub id or official .pth), tiny-random. One
       # of: dinov2, onnx, tiny-random. [ro]

@@ -98,8 +98,8 @@ def test_encoder_rejects_bad_shapes():
         NeuronEncoder(100, EncoderConfig(channels=[8, 8, 8]))
     with pytest.raises(ConfigError, match='must patchify'):
         NeuronEncoder(100, EncoderConfig(kernels=[5, 3, 3, 3, 3, 3], strides=[2, 1, 1, 1, 1, 1]))
-    with pytest.raises(ConfigError, match='shrink'):
-        NeuronEncoder(10, EncoderConfig(strides=[0, 9, 9, 9, 9, 9]))
+    with pytest.raises(ConfigError, match='must be positive'):
+        NeuronEncoder(100, EncoderConfig(strides=[0, 2, 0, 2, 1, 1]))
     with pytest.raises(ConfigError, match='100-bin'):
         NeuronEncoder(100)(torch.rand(2, 50))
 

@@ -41,6 +41,12 @@ def brute_force(entries: np.ndarray, queries: np.ndarray, k: int,
     return np.take_along_axis(d, idx, 1), idx
 
 
+def walks_cells(index: SearchIndex, max_entry: int | None = None) -> bool:
+    """Whether a search would use the inverted file (rather than the exact fallback)."""
+    limit = index.ntotal if max_entry is None else max_entry
+    return index.is_approximate and index._approx_params(1, limit, None) is not None
+
+
 @pytest.fixture(scope='module')
 def data() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """3000 entries (300 places) and 200 queries."""
@@ -63,10 +69,12 @@ def test_flat_matches_numpy_brute_force(data):
 def test_approx_agrees_with_exact_and_adds_incrementally(data):
     """Approximate top-1 agrees with exact on >= 99% of queries; numbering survives training."""
     entries, queries, _ = data
-    index = SearchIndex(DIM, kind='approx', train_size=1000, reduce_dim=64)
+    index = SearchIndex(DIM, kind='approx', train_size=1000, reduce_dim=64, nprobe=8,
+                        retrain_growth=None)
     for chunk in np.array_split(entries, 5):  # trains during the second add
         index.add(chunk)
-    assert index.is_approximate and index.ntotal == 3000
+    assert index.is_approximate and index.ntotal == 3000 and index.cells == 30
+    assert walks_cells(index)
     dist, idx = index.search(queries, 3)
     ref_d, ref_i = brute_force(entries, queries, 1)
     agree = idx[:, 0] == ref_i[:, 0]
@@ -83,11 +91,11 @@ def test_approx_agrees_with_exact_and_adds_incrementally(data):
 def test_auto_switches_at_threshold_and_float16_storage(data):
     """'auto' stays exact below its threshold; float16 storage still re-ranks exactly."""
     entries, queries, _ = data
-    index = SearchIndex(DIM, kind='auto', auto_threshold=2000, storage='float16')
+    index = SearchIndex(DIM, kind='auto', auto_threshold=2000, storage='float16', nprobe=8)
     index.add(entries[:1999])
     assert not index.is_approximate
     index.add(entries[1999:])
-    assert index.is_approximate
+    assert index.is_approximate and walks_cells(index)
     _, idx = index.search(queries, 1)
     _, exact_idx = index.search(queries, 1, exact=True)
     _, ref_i = brute_force(entries, queries, 1)
@@ -100,8 +108,10 @@ def test_auto_switches_at_threshold_and_float16_storage(data):
 def test_max_entry_restricts_results(data, kind):
     """Only entries below max_entry come back, padded with -1 / inf when too few."""
     entries, queries, src = data
-    index = SearchIndex(DIM, kind=kind, train_size=1000, reduce_dim=64)
+    index = SearchIndex(DIM, kind=kind, train_size=1000, reduce_dim=64, nprobe=8)
     index.add(entries)
+    assert walks_cells(index, 2500) == (kind == 'approx')
+    assert not walks_cells(index, 2)
     # 2500 of 3000 admissible: the approximate kind walks its graph with a range selector.
     dist, idx = index.search(queries, 5, max_entry=2500)
     assert np.all(idx < 2500) and np.all(idx >= 0)
@@ -132,10 +142,11 @@ def test_k_larger_than_index_is_padded():
 def test_explicit_training_on_a_sample(data):
     """train(sample) switches to the approximate index before any add."""
     entries, queries, _ = data
-    index = SearchIndex(DIM, kind='approx', reduce_dim=64)
+    index = SearchIndex(DIM, kind='approx', reduce_dim=64, nprobe=8, retrain_growth=None)
     index.train(entries[::3])
     assert index.is_approximate and index.ntotal == 0
     index.add(entries)
+    assert walks_cells(index)
     _, idx = index.search(queries, 1)
     assert (idx[:, 0] == brute_force(entries, queries, 1)[1][:, 0]).mean() >= 0.99
     with pytest.raises(ConfigError, match='already trained'):
@@ -145,10 +156,12 @@ def test_explicit_training_on_a_sample(data):
 def test_retrain_growth_refits_on_the_grown_map(data):
     """retrain_growth=2 refits whenever the index doubled, keeping agreement."""
     entries, queries, _ = data
-    index = SearchIndex(DIM, kind='approx', train_size=500, reduce_dim=64, retrain_growth=2)
+    index = SearchIndex(DIM, kind='approx', train_size=500, reduce_dim=64, nprobe=8,
+                        retrain_growth=2)
     for chunk in np.array_split(entries, 6):
         index.add(chunk)
-    assert index._trained_at == 2000  # trained at 500, refitted at 1000 and 2000
+    assert index._trained_at == 2000 and index.cells == 51  # 500, then refits at 1000, 2000
+    assert walks_cells(index)
     _, idx = index.search(queries, 1)
     assert (idx[:, 0] == brute_force(entries, queries, 1)[1][:, 0]).mean() >= 0.99
 

@@ -105,6 +105,9 @@ class TrainConfig:
     refresh_every: int = 1500
     positives_per_triplet: int = 1
     negatives_per_triplet: int = 5
+    #: Divide each triplet's distances by their mean before the margin: shrinking every
+    #: distance (the collapse hard negatives drive weak features to) then no longer pays.
+    scale_invariant: bool = False
     #: Negatives are drawn at random among this many hardest ones (0 = the hardest, paper).
     negatives_from_top: int = 0
     batch_triplets: int = 4
@@ -206,6 +209,10 @@ class NodeConfig:
     diagnostics_period: float = 1.0
     #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.
     max_image_pixels: int = 50_000_000
+    #: Map search: flat (exact), approx (PCA + HNSW + exact re-ranking) or auto.
+    index: str = 'auto'
+    #: With index auto: entries from which the approximate index is used (trained once).
+    index_approx_above: int = 5000
 
 
 @dataclass

@@ -103,10 +103,7 @@ class NeuronEncoder(nn.Module):
             self._shapes.append((in_ch, length))
             pad = 0 if i == 0 else kernel // 2
             convs.append(nn.Conv1d(in_ch, out_ch, kernel, stride, pad))
-            length = (length + 2 * pad - kernel) // stride + 1
-            if length < 1:
-                raise ConfigError(f'encoder: the conv layers shrink {bins} bins to nothing; '
-                                  'use smaller strides or kernels')
+            length = (length + 2 * pad - kernel) // stride + 1  # >= 1: 'same' padding
             in_ch = out_ch
         self.convs = nn.ModuleList(convs)
         h1, h2 = cfg.hidden

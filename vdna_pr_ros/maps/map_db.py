@@ -346,7 +346,9 @@ class MapDatabase:
               **options: Any) -> SearchIndex:
         """Return the :class:`SearchIndex` over the map, built on first use, kept in sync.
 
-        Calling again with other settings rebuilds it. ``options`` go to SearchIndex.
+        Calling again with other settings rebuilds it. ``options`` go to SearchIndex; the
+        index keeps its own copy of the vectors, so for very large maps pass
+        ``storage='float16'`` (half the memory, exact re-ranking on float16-rounded values).
         """
         key = (kind, auto_threshold, rerank, tuple(sorted(options.items())))
         if self._index is None or key != self._index_key:

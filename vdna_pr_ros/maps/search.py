@@ -10,11 +10,14 @@ Index kinds (``SearchIndex(kind=...)``):
     Once ``train_size`` entries exist: a PCA projection to ``reduce_dim`` dimensions, an
     inverted file (``faiss.IndexIVFFlat``, ``nlist`` k-means cells, ``nprobe`` visited) over
     the reduced vectors proposes ``rerank`` candidates, and ``faiss.IndexRefine`` re-ranks
-    them with exact L2 against the stored full vectors. Training is deterministic: the PCA uses an evenly
-    spaced sample of ``pca_sample`` entries and a randomized range finder with a fixed seed,
-    k-means a fixed seed. Until ``train_size`` entries exist the index is exact and flat.
-    Later entries are projected and assigned with the model fitted at training time; with
-    ``retrain_growth=g`` the model is refitted whenever the index has grown g-fold since.
+    them with exact L2 against the stored full vectors. Training is deterministic: the PCA
+    uses an evenly spaced sample of ``pca_sample`` entries and a randomized range finder with
+    a fixed seed, k-means (on every entry's reduced vector) a fixed seed. Until
+    ``train_size`` entries exist the index is exact and flat. Later entries are projected
+    and assigned with the model fitted at training time, and the model is refitted on all
+    entries whenever the index has grown ``retrain_growth``-fold since (default 2; None:
+    never), so the cell count keeps up with the map; each refit pauses ``add`` for about
+    one build (tens of seconds at 100k x 36864).
 ``auto``
     ``flat`` below ``auto_threshold`` entries, then switches to ``approx`` (a one-off training
     pass over every entry stored so far).
@@ -86,8 +89,10 @@ def as_descriptor_matrix(x: Any, dim: int, what: str = 'descriptors') -> np.ndar
             f'{what}: descriptor dimension {arr.shape[1]!r} does not match the index/map '
             f'dimension {dim!r}; were they computed with another backbone, neuron selection '
             f'or method?')
-    if not np.isfinite(arr).all():
-        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
+    step = max(1, (64 << 20) // max(1, 4 * dim))  # bounded temporaries for huge maps
+    bad = sum(int(np.count_nonzero(~np.isfinite(arr[i:i + step]).all(axis=1)))
+              for i in range(0, arr.shape[0], step))
+    if bad:
         raise ActivationError(f'{what}: {bad} of {arr.shape[0]} row(s) contain NaN or inf')
     return np.ascontiguousarray(arr)
 
@@ -117,6 +122,9 @@ def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0,
     mean = sample.mean(axis=0, dtype=np.float64).astype(np.float32)
     centred = sample - mean
     m, d = centred.shape
+    if not np.any(centred):
+        raise DatasetError(
+            f'cannot train the approximate index: the {m} sampled descriptors are all equal')
     width = min(out_dim + 16, m, d)
     rng = np.random.default_rng(seed)
     basis = _orthonormalise(centred @ rng.standard_normal((d, width), dtype=np.float32))
@@ -126,9 +134,9 @@ def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0,
     evals, evecs = np.linalg.eigh((proj @ proj.T).astype(np.float64))
     order = np.argsort(evals)[::-1][:out_dim]
     order = order[evals[order] > max(evals.max(initial=0.0), 0.0) * 1e-10]
-    if order.size == 0 or not np.any(centred):
-        raise DatasetError(
-            f'cannot train the approximate index: the {m} sampled descriptors are all equal')
+    if order.size == 0:
+        raise DatasetError(f'cannot train the approximate index: the {m} sampled '
+                           f'descriptors span no direction')
     comps = (evecs[:, order].T / np.sqrt(evals[order])[:, None]).astype(np.float32) @ proj
     rows = np.arange(comps.shape[0])
     signs = np.sign(comps[rows, np.abs(comps).argmax(axis=1)])
@@ -151,8 +159,8 @@ class SearchIndex:
 
     def __init__(self, dim: int, kind: str = 'auto', auto_threshold: int = 20000,
                  rerank: int = 100, *, reduce_dim: int = 128, train_size: int = 2048,
-                 pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 32,
-                 storage: str = 'float32', retrain_growth: float | None = None) -> None:
+                 pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 64,
+                 storage: str = 'float32', retrain_growth: float | None = 2.0) -> None:
         """Create an empty index for ``dim``-dimensional descriptors.
 
         ``nlist`` None picks ``min(4 sqrt(n), n / 39)`` cells for the n entries present at
@@ -318,7 +326,11 @@ class SearchIndex:
         ivf = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_L2)
         ivf.cp.seed = KMEANS_SEED
         ivf.cp.max_points_per_centroid = 256
-        _faiss_call('train the inverted file', lambda: ivf.train(reduced))
+        if nlist == 1:  # nothing to cluster (and faiss would warn about too few points)
+            quantizer.add(reduced.mean(axis=0, keepdims=True))
+            ivf.is_trained = True
+        else:
+            _faiss_call('train the inverted file', lambda: ivf.train(reduced))
         return ivf
 
     # -- searching --------------------------------------------------------------------------

@@ -120,6 +120,7 @@ class LivePipeline:
         else:
             self.map = LiveMap(None, record)
         self.map.topic = node.image_topic
+        self.map.configure_index(node.index, node.index_approx_above)
         self.describer = StreamingDescriber(self.encoder, self.method, cfg.vdna.seq_len,
                                             int(node.max_frame_gap * 1e9))
         self.adding = node.online

@@ -34,6 +34,7 @@ class LiveMap:
         self.map_id = db.map_id if db is not None else str(uuid.uuid4())
         self.revision = 0
         self.topic = ''
+        self.index_kind, self.approx_above = 'auto', 5000
         # Running maximum of the online entries' stamps: keeps "old enough" a prefix.
         self._cummax = np.zeros(64, np.int64)
         self._n_online = 0
@@ -54,6 +55,16 @@ class LiveMap:
             self.db.check_compatible(expected, f'map file {self.path!r}')
 
     # -- search -----------------------------------------------------------------------------
+    def configure_index(self, kind: str, approx_above: int) -> None:
+        """Choose the search index; build it now (an approximate one trains here, once)."""
+        self.index_kind, self.approx_above = kind, int(approx_above)
+        if self.db is not None and len(self.db):
+            self._index()
+
+    def _index(self):
+        # MapDatabase keeps one index in sync with appends; same settings return the same one.
+        return self.db.index(kind=self.index_kind, auto_threshold=self.approx_above)
+
     def searchable(self, query_stamp_ns: int, exclude_ns: int, exclude_entries: int) -> int:
         """Entries a query may match: every prebuilt one plus the online ones old enough.
 
@@ -69,7 +80,7 @@ class LiveMap:
         """Best-first candidates among entries ``< max_entry``."""
         if self.db is None or max_entry <= 0:
             return []
-        dist, idx = self.db.search(query, min(k, max_entry), max_entry=max_entry)
+        dist, idx = self._index().search(query, min(k, max_entry), max_entry=max_entry)
         keep = idx[0] >= 0
         idx, dist = idx[0][keep], dist[0][keep]
         stamps = self.db.stamps_ns[idx, -1]

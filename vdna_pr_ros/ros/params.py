@@ -27,6 +27,7 @@ from vdna_pr_ros.backbones import BACKBONE_KINDS
 from vdna_pr_ros.config import (
     BackboneConfig, Config, DescriptorConfig, NodeConfig, VdnaConfig)
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.maps.search import KINDS as INDEX_KINDS
 
 #: The config sections exposed as parameters, in declaration order.
 SECTIONS: dict[str, type] = {'node': NodeConfig, 'backbone': BackboneConfig,
@@ -64,6 +65,8 @@ RULES: dict[str, Rule] = {
     'node.publish_match_image': Rule(),
     'node.diagnostics_period': Rule(0.01, 3600.0),
     'node.max_image_pixels': Rule(1, 1_000_000_000),
+    'node.index': Rule(choices=INDEX_KINDS, read_only=True),
+    'node.index_approx_above': Rule(2, 1_000_000_000, read_only=True),
     'backbone.kind': Rule(choices=tuple(sorted(BACKBONE_KINDS)), read_only=True),
     'backbone.weights': Rule(read_only=True),
     'backbone.arch': Rule(choices=('vits14', 'vitb14', 'vitl14', 'vitg14'), read_only=True),

@@ -387,7 +387,9 @@ class VprNode(Node):
         self._slot.close()
         self._worker.join(timeout=30.0)
         path = self.cfg.node.save_map_on_shutdown
-        if path:
+        if path and not len(self.pipeline.map):
+            self.get_logger().warning(f'the map is empty: nothing saved to {path}')
+        elif path:
             with self._lock:
                 size = self.pipeline.save_map(path)
             self.get_logger().info(f'saved the map ({size} entries) to {path}')

@@ -171,6 +171,9 @@ class Trainer:
         desc = self._describe(codes, neurons, self.cfg.loss_on).view(*ids.shape, -1)
         d_pos = torch.linalg.vector_norm(desc[:, 0] - desc[:, 1], dim=-1)
         d_neg = torch.linalg.vector_norm(desc[:, :1] - desc[:, 2:], dim=-1)
+        if self.cfg.scale_invariant:
+            scale = torch.cat([d_pos[:, None], d_neg], dim=1).mean(dim=1).clamp_min(1e-6)
+            d_pos, d_neg = d_pos / scale, d_neg / scale[:, None]
         per_triplet = torch.relu(d_pos[:, None] - d_neg + self.cfg.margin).mean(dim=1)
         loss = per_triplet.mean()
         if not torch.isfinite(loss):
