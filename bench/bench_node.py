@@ -1,4 +1,5 @@
-"""Benchmark the live node (issue 'The ROS 2 node'): rates, latency, stage costs, 10k-entry map.
+"""
+Benchmark the live node (issue 'The ROS 2 node'): rates, latency, stage costs, 10k-entry map.
 
 With the shared MobileNetV2 and the Gardens Point bags:
 

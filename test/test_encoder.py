@@ -122,7 +122,8 @@ def test_checkpoint_round_trip_is_self_contained(tmp_path):
     path = _checkpoint(tmp_path, calib)
     ckpt = EncoderCheckpoint.load(path)
     assert ckpt.calibration.calibration_id == calib.calibration_id
-    assert torch.equal(ckpt.calibration.lo, calib.lo) and torch.equal(ckpt.calibration.hi, calib.hi)
+    assert torch.equal(ckpt.calibration.lo, calib.lo)
+    assert torch.equal(ckpt.calibration.hi, calib.hi)
     assert ckpt.seq_len == 5 and ckpt.training_data == {'traverses': ['a', 'b']}
     assert ckpt.calibration.layer_names == calib.layer_names
     hist = _hist(16, calib.bins)

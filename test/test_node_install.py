@@ -1,4 +1,5 @@
-"""``colcon build``, then what ``ros2 run vdna_pr_ros vpr_node`` relies on (no ros2cli on PyPI).
+"""
+``colcon build``, then what ``ros2 run vdna_pr_ros vpr_node`` relies on (no ros2cli on PyPI).
 
 ``ros2 run`` asks ament_index for the package prefix and executes
 ``<prefix>/lib/vdna_pr_ros/vpr_node``; sourcing the install's setup script sets

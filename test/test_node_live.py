@@ -1,4 +1,5 @@
-"""Across processes on the shared bags: live Recall@1 of the node vs ``vdna-pr-eval`` offline.
+"""
+Across processes on the shared bags: live Recall@1 of the node vs ``vdna-pr-eval`` offline.
 
 The map is built by ``vdna-pr-map`` from the day_right bag (raw Image, .db3) with the shared
 MobileNetV2; a publisher in this process plays every frame of the day_left bag

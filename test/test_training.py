@@ -141,7 +141,7 @@ def test_mining_rejects_bad_schedules():
 # -- trainer on real frames --------------------------------------------------------------
 @pytest.fixture(scope='module')
 def nordland_small(tmp_path_factory):
-    """The first 70 Nordland frames of each season, copied to a temporary folder."""
+    """Copy the first 70 Nordland frames of each season to a temporary folder."""
     src = require_shared('data', 'nordland_64x32')
     root = tmp_path_factory.mktemp('nordland')
     for season in ('summer', 'winter'):

@@ -1,4 +1,5 @@
-"""Streaming window state: the live counterpart of :func:`vdna_pr_ros.methods.iter_windows`.
+"""
+Streaming window state: the live counterpart of :func:`vdna_pr_ros.methods.iter_windows`.
 
 A :class:`StreamingWindow` keeps, for the last L frames of a stream, the summed histogram counts
 (a :class:`~vdna_pr_ros.vdna.window.SlidingWindow`) plus a ring of their pooled (and local)
@@ -73,7 +74,8 @@ class StreamingWindow:
 
     def push(self, counts: torch.Tensor, pooled: torch.Tensor, stamp_ns: int,
              local: torch.Tensor | None = None) -> str | None:
-        """Add one frame's (N, B) counts, (N,) pooled and optional (C, P) local features.
+        """
+        Add one frame's (N, B) counts, (N,) pooled and optional (C, P) local features.
 
         Returns the reason (``'backwards'`` or ``'gap'``) when the sequence broke and the window
         was emptied before this frame went in, else None.
@@ -111,7 +113,8 @@ class StreamingWindow:
 
 def encode_frame(encoder: FrameEncoder, rgb: np.ndarray,
                  lap: Callable[[str], None] = lambda stage: None) -> dict:
-    """One frame through ``encoder``: what :meth:`FrameEncoder.encode` returns, stage by stage.
+    """
+    One frame through ``encoder``: what :meth:`FrameEncoder.encode` returns, stage by stage.
 
     ``lap(stage)`` is called after ``'backbone'`` and after ``'binning'`` so that callers can
     time them; the numbers equal those of ``encoder.encode([rgb])``.
@@ -158,7 +161,8 @@ class StreamingDescriber:
 
     def push(self, rgb: np.ndarray, stamp_ns: int,
              timer: StageTimer | None = None) -> tuple[torch.Tensor | None, str | None]:
-        """Add one frame; return ``(descriptor (D,) or None until full, reset reason)``.
+        """
+        Add one frame; return ``(descriptor (D,) or None until full, reset reason)``.
 
         Raises :class:`~vdna_pr_ros.errors.ActivationError` on NaN/inf activations (the frame
         stays out of the window) or on a NaN/inf descriptor.
@@ -181,7 +185,8 @@ class StreamingDescriber:
 
 
 class LatestSlot:
-    """Newest-only mailbox between a fast producer and a slow consumer (bounded: one item).
+    """
+    Newest-only mailbox between a fast producer and a slow consumer (bounded: one item).
 
     :meth:`put` replaces an item the consumer has not taken yet and counts it as dropped, so a
     slow backbone processes the newest frame and latency stays bounded instead of a queue

@@ -1,4 +1,5 @@
-"""``vdna-pr-demo``: the whole pipeline live — map a traverse, replay another into the node.
+"""
+``vdna-pr-demo``: the whole pipeline live — map a traverse, replay another into the node.
 
 1. ``vdna-pr-map`` builds a map from the reference traverse (domain calibration on it);
 2. the node starts as a separate process (``lib/vdna_pr_ros/vpr_node`` when the package is

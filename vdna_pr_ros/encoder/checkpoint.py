@@ -16,7 +16,6 @@ import hashlib
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from vdna_pr_ros.artefacts import load_artefact, require_match, save_artefact
 from vdna_pr_ros.config import EncoderConfig

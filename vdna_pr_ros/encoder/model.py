@@ -10,20 +10,26 @@ mass of ReLU layers piles up in the bin of 0, and the square root lifts the smal
 tell places apart) and the cumulative distribution (1-D EMD is the L1 distance between CDFs, so
 the quantile/EMD geometry is one linear layer away). Both are fixed functions of the histogram.
 
-Why these sizes (budget: encoding all 9216 ViT-B neurons of a window <= 10 % of one ViT-B/14
-224-px forward, ~0.7 s here, i.e. <= 70 ms for 9216 neurons, ~7.6 us per neuron on 2 cores).
-Small 1-D convolutions run at a few GFLOP/s on a CPU, so E must stay near 0.1 MFLOP per neuron:
+Why these sizes (budget: encoding all 9216 ViT-B neurons of one window <= 10 % of one
+ViT-B/14 224-px forward on this 2-core CPU; ``bench/bench_encoder.py`` measures both side by
+side). On this CPU small 1-D convolutions (``Conv1d`` with 8-32 channels) run ~4x slower than
+one matrix product of the same work, and elementwise passes over activations cost as much as the
+arithmetic, so E is sized by the floats it touches per neuron:
 
 * conv1 patchifies: kernel = stride = ceil(b / 20), so any bin count (100 here, 500 in the
-  paper) becomes 20 positions after one layer, and the cost of everything after it does not
-  grow with b. A strided, non-overlapping first layer loses nothing a learned linear map of
-  each bin group could keep, and the conv layers after it mix neighbouring groups.
-* conv2..conv6: kernel 3 (the smallest that mixes neighbours), strides 1, 2, 1, 2, 1 so that
-  the receptive field covers the whole histogram (20 -> 10 -> 5 positions) while widths grow
-  8 -> 16 -> 16 -> 32 -> 32 -> 32; the width doubles where the length halves, as in most CNNs,
-  which keeps the per-layer cost flat (~15 kMAC each).
-* linear 32*5 -> 64 -> 32 -> h. About 70 kMAC per neuron in total, 0.65 GMAC per 9216 neurons.
-  ``bench/bench_encoder.py`` measures E against the ViT-B forward side by side.
+  paper) becomes 20 positions after one layer and nothing after it grows with b. A
+  non-overlapping first layer is a learned linear map of each bin group; the conv layers after
+  it mix neighbouring groups.
+* conv2..conv6: kernel 3 (the smallest that mixes neighbours), strides 2, 1, 2, 1, 1 so that
+  the receptive field spans the whole histogram (20 -> 10 -> 5 positions) while widths grow
+  8 -> 16 -> 16 -> 32 -> 32 -> 32: the width doubles where the length halves, so every layer
+  holds 160 activations per neuron (a flat cost profile, no layer dominating).
+* linear 32*5 -> 64 -> 32 -> h.
+* Execution: each conv layer is unrolled into a dense matrix (scattered from its weights, so
+  gradients still reach ordinary conv weights) and E runs as nine GEMMs: 200x160, five 160x160,
+  160x64, 64x32, 32x4 = ~172 kMAC per neuron (~63 kMAC of true conv work), ~1.6 GMAC for a
+  9216-neuron window, ~1100 floats of activations per neuron. The first layer folds the CDF
+  view into its weights (the CDF is linear in the histogram), so E's input pass is one sqrt.
 
 Layers are conv + ReLU without normalisation layers: batch statistics across neurons would make
 one neuron's code depend on the others, and the input views are already scaled to [0, 1].
@@ -126,7 +132,7 @@ class NeuronEncoder(nn.Module):
             nn.init.zeros_(module.bias)
 
     def unrolled(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """The six conv layers as dense (in, out) matrices + biases on flat activations.
+        """Return the six conv layers as dense (in, out) matrices + biases on flat inputs.
 
         Small 1-D convolutions run several times slower than one matrix product on a CPU; at
         these lengths (<= 20 positions) each unrolled matrix is small, so E is nine GEMMs.
@@ -178,7 +184,7 @@ class NeuronEncoder(nn.Module):
         return torch.cat(out).reshape(*hist.shape[:-1], self.code_dim)
 
     def reference_forward(self, hist: torch.Tensor) -> torch.Tensor:
-        """The same function computed with ordinary Conv1d calls (for tests)."""
+        """Compute the same function with ordinary Conv1d calls (for tests)."""
         flat = self._flat(hist)
         pad = self.padded - self.bins
         cdf = torch.cumsum(flat, dim=-1)

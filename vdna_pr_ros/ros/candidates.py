@@ -1,4 +1,5 @@
-"""The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
+"""
+The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
 
 There is no standard ROS message for place-recognition candidates, so the node publishes one
 JSON object per processed window. Version 1 (``schema_version: 1``)::

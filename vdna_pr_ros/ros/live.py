@@ -1,4 +1,5 @@
-"""What the node does with one decoded frame, without any ROS: window, descriptor, search, add.
+"""
+What the node does with one decoded frame, without any ROS: window, descriptor, search, add.
 
 :class:`LivePipeline` is built from a :class:`~vdna_pr_ros.config.Config` (backbone,
 calibration, method, map) and fails fast with a :class:`~vdna_pr_ros.errors.VdnaPrError` whose

@@ -1,4 +1,5 @@
-"""The node's searchable map: a prebuilt map from ``vdna-pr-map`` plus entries added online.
+"""
+The node's searchable map: a prebuilt map from ``vdna-pr-map`` plus entries added online.
 
 Entries are numbered in insertion order, prebuilt ones first, so "entries older than a gap"
 is a prefix of the entry numbers and the search restricts itself with ``max_entry`` inside
@@ -66,7 +67,8 @@ class LiveMap:
         return self.db.index(kind=self.index_kind, auto_threshold=self.approx_above)
 
     def searchable(self, query_stamp_ns: int, exclude_ns: int, exclude_entries: int) -> int:
-        """Entries a query may match: every prebuilt one plus the online ones old enough.
+        """
+        Entries a query may match: every prebuilt one plus the online ones old enough.
 
         An online entry qualifies when its newest frame is at least ``exclude_ns`` older than
         the query and it is not among the newest ``exclude_entries`` online entries.

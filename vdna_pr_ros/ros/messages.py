@@ -1,4 +1,5 @@
-"""The only module that converts ROS messages to and from the package's plain types.
+"""
+The only module that converts ROS messages to and from the package's plain types.
 
 Images are decoded by the shared decoders of :mod:`vdna_pr_ros.io.images` (the same code the
 offline tools use on bags), so a frame means the same pixels live and offline.

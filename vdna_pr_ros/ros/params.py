@@ -1,4 +1,5 @@
-"""ROS parameters of the node, derived from the dataclass schema in :mod:`vdna_pr_ros.config`.
+"""
+ROS parameters of the node, derived from the dataclass schema in :mod:`vdna_pr_ros.config`.
 
 Every field of the ``node``, ``backbone``, ``vdna`` and ``descriptor`` sections becomes the
 parameter ``section.field`` with the dataclass default, the field's ``#:`` doc comment as its
@@ -209,7 +210,8 @@ def check_changes(changes: dict[str, Any], current: Config) -> str | None:
 
 
 def declare(node: Node) -> Config:
-    """Declare every parameter on ``node`` and return the resulting :class:`Config`.
+    """
+    Declare every parameter on ``node`` and return the resulting :class:`Config`.
 
     Overrides of the wrong type or out of range (``--ros-args -p`` / ``--params-file``)
     raise :class:`ConfigError` naming the parameter and what it expects.

@@ -1,4 +1,5 @@
-"""Replay a bag's images into a running node over DDS and collect its candidates.
+"""
+Replay a bag's images into a running node over DDS and collect its candidates.
 
 Used by the demo (``vdna-pr-demo``), the benchmark and the cross-process tests: messages are
 read from the bag as stored (the CDR bytes rosbag2 recorded) and published by a real rclpy
@@ -196,7 +197,8 @@ class LiveClient:
     def play(self, msgs: Sequence[Any], rate_hz: float, restamp: bool = False,
              stamp_offset_ns: int = 0, on_sent: Callable[[int, int], None] | None = None,
              lockstep_after: int | None = None, lockstep_timeout: float = 10.0) -> float:
-        """Publish ``msgs`` at ``rate_hz`` (absolute schedule, no drift); return seconds taken.
+        """
+        Publish ``msgs`` at ``rate_hz`` (absolute schedule, no drift); return seconds taken.
 
         ``restamp`` replaces each header stamp with the wall-clock time of publication (for
         end-to-end latency); otherwise ``stamp_offset_ns`` is added to the recorded stamp.

@@ -1,4 +1,5 @@
-"""``ros2 run vdna_pr_ros vpr_node``: live loop-closure candidates from a camera topic.
+"""
+``ros2 run vdna_pr_ros vpr_node``: live loop-closure candidates from a camera topic.
 
 Topics
     subscribes ``node.image_topic`` (``sensor_msgs/Image`` or ``CompressedImage``, see

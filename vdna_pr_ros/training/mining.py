@@ -41,7 +41,7 @@ class Triplets:
         return int(self.query.size)
 
     def take(self, index: np.ndarray) -> 'Triplets':
-        """The triplets at ``index``."""
+        """Return the triplets at ``index``."""
         return Triplets(self.query[index], self.positive[index], self.negatives[index],
                         self.loss[index], self.kept[index])
 

@@ -300,7 +300,7 @@ class Trainer:
 
     # -- checkpoints -------------------------------------------------------------------
     def checkpoint(self, with_state: bool = False) -> EncoderCheckpoint:
-        """The current model as a self-contained checkpoint."""
+        """Return the current model as a self-contained checkpoint."""
         state = {}
         if with_state:
             state = {'optimizer': self.optim.state_dict(), 'epoch': self.epoch,

@@ -92,7 +92,7 @@ class WindowSet:
 
 def make_windows(feats: Sequence[TraverseFeatures], seq_len: int,
                  metric: bool = False) -> WindowSet:
-    """Number the windows of ordered traverses; places from frame index or from poses."""
+    """Give every window of ordered traverses an id and a place (frame index or pose)."""
     if len(feats) < 2:
         raise DatasetError(f'training needs at least two traverses of the same route (queries '
                            f'and a map), got {len(feats)}')
