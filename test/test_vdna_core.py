@@ -12,7 +12,7 @@ from vdna_pr_ros.errors import ActivationError, ArtefactFormatError, Incompatibl
 from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 from vdna_pr_ros.vdna.distances import emd, emd_matrix, emd_per_neuron
 from vdna_pr_ros.vdna.histogram import Binner, histc_reference, normalise
-from vdna_pr_ros.vdna.quantiles import quantile_codes, quantile_emd
+from vdna_pr_ros.vdna.quantiles import quantile_codes, quantile_codes_from_counts, quantile_emd
 from vdna_pr_ros.vdna.window import SlidingWindow, window_sums
 
 
@@ -142,3 +142,15 @@ def test_torch_binning_rejects_nan(calib, tiny):
     layers[0][0, 0, 0] = float('inf')
     with pytest.raises(ActivationError, match="layer 'conv1'"):
         Binner(calib, compiled=False).bin_batch(layers)
+
+
+def test_compiled_quantiles_match_the_torch_definition():
+    gen = torch.Generator().manual_seed(1)
+    counts = torch.randint(0, 4, (3, 50, 40), generator=gen, dtype=torch.int32)
+    counts[0, 0] = 0
+    counts[0, 0, 7] = 9  # a point mass
+    counts[1, 1, :] = 0
+    counts[1, 1, -1] = 3  # mass only in the last bin
+    fast = quantile_codes_from_counts(counts, 4)
+    slow = quantile_codes(normalise(counts), 4)
+    assert torch.allclose(fast, slow, atol=1e-5)

@@ -98,6 +98,9 @@ def build_map(feats: TraverseFeatures, method: Method, config: dict, seq_len: in
     if feats.poses is not None:
         poses = np.full((len(keep), 7), np.nan)
         poses[:, :3] = feats.poses[last[keep]]
+        # orientation is not tracked per frame: identity where the position is known
+        known = np.isfinite(poses[:, :3]).all(axis=1)
+        poses[known, 3:] = (0.0, 0.0, 0.0, 1.0)
     db = MapDatabase(desc.shape[1], seq_len, config, notes=notes)
     names = np.asarray(feats.names, dtype=object)
     db.extend(desc[keep], feats.stamps_ns[frames], source=feats.meta.get('source', ''),

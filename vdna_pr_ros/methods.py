@@ -21,7 +21,7 @@ from vdna_pr_ros.features import TraverseFeatures
 from vdna_pr_ros.selection import select_neurons
 from vdna_pr_ros.vdna.distances import emd_matrix
 from vdna_pr_ros.vdna.histogram import normalise
-from vdna_pr_ros.vdna.quantiles import quantile_codes
+from vdna_pr_ros.vdna.quantiles import quantile_codes_from_counts
 
 #: Windows processed at once offline; bounds memory to chunk x neurons x bins int32.
 WINDOW_CHUNK = 16
@@ -78,6 +78,12 @@ class Method(abc.ABC):
         self.neurons = select_neurons(cfg.selection, calibration_meta['layer_names'],
                                       calibration_meta['neurons_per_layer'])
 
+    def selected(self, per_neuron: torch.Tensor) -> torch.Tensor:
+        """Return the selected neurons of a (W, N, ...) tensor (no copy when all are)."""
+        if self.neurons.numel() == per_neuron.shape[1]:
+            return per_neuron
+        return per_neuron[:, self.neurons]
+
     def describe(self) -> dict:
         """What a map must record to be searchable with this method (compatibility keys)."""
         return {'method': self.name, 'selection': self.cfg.selection,
@@ -118,8 +124,7 @@ class QuantileVdna(Method):
 
     def describe_windows(self, batch: WindowBatch) -> torch.Tensor:
         """Flattened (W, N_sel * k) quantile codes."""
-        hist = normalise(batch.counts[:, self.neurons])
-        codes = quantile_codes(hist, self.cfg.quantiles)
+        codes = quantile_codes_from_counts(self.selected(batch.counts), self.cfg.quantiles)
         # scaled so that squared L2 / (N k) is the mean squared quantile difference
         return codes.flatten(1) / np.sqrt(codes.shape[1])
 

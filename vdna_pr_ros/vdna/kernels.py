@@ -79,3 +79,37 @@ if numba is not None:
     replace_frame = numba.njit(cache=True, nogil=True)(_replace_frame)
 else:
     replace_frame = None
+
+
+def _quantiles(counts, k, out):  # pragma: no cover - compiled
+    rows, bins = counts.shape
+    for r in range(rows):
+        total = 0.0
+        for b in range(bins):
+            total += counts[r, b]
+        if total <= 0:
+            for j in range(k):
+                out[r, j] = 0.0
+            continue
+        j = 0
+        target = (j + 0.5) / k * total
+        below = 0.0
+        for b in range(bins):
+            mass = float(counts[r, b])
+            cum = below + mass
+            while j < k and cum >= target:
+                frac = (target - below) / mass if mass > 0 else 0.0
+                frac = min(max(frac, 0.0), 1.0)
+                out[r, j] = (b + frac) / bins * 2.0 - 1.0
+                j += 1
+                target = (j + 0.5) / k * total
+            below = cum
+        while j < k:  # rounding left the last level above the total
+            out[r, j] = 1.0
+            j += 1
+
+
+if numba is not None:
+    quantiles_from_counts = numba.njit(cache=True, nogil=True)(_quantiles)
+else:
+    quantiles_from_counts = None

@@ -8,7 +8,11 @@ the normalised [-1, 1] calibrated range, with linear interpolation inside a bin.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+from vdna_pr_ros.vdna import kernels
+from vdna_pr_ros.vdna.histogram import normalise
 
 
 def quantile_codes(hist: torch.Tensor, k: int = 4) -> torch.Tensor:
@@ -25,6 +29,22 @@ def quantile_codes(hist: torch.Tensor, k: int = 4) -> torch.Tensor:
     frac = ((levels - below) / mass).clamp_(0, 1)
     pos = (idx.float() + frac) / bins  # in [0, 1] of the calibrated range
     return (pos * 2 - 1).reshape(hist.shape[:-1] + (k,))
+
+
+def quantile_codes_from_counts(counts: torch.Tensor, k: int = 4) -> torch.Tensor:
+    """
+    Return the same codes as :func:`quantile_codes` straight from integer window counts.
+
+    One compiled pass per neuron (no normalised float copy, no cumsum / searchsorted
+    passes), which is what keeps a live window's descriptor cheap next to the backbone.
+    """
+    if kernels.quantiles_from_counts is None:
+        return quantile_codes(normalise(counts), k)
+    bins = counts.shape[-1]
+    flat = np.ascontiguousarray(counts.reshape(-1, bins).numpy())
+    out = np.empty((flat.shape[0], k), np.float32)
+    kernels.quantiles_from_counts(flat, k, out)
+    return torch.from_numpy(out).reshape(counts.shape[:-1] + (k,))
 
 
 def quantile_emd(codes_a: torch.Tensor, codes_b: torch.Tensor) -> torch.Tensor:
