@@ -1,4 +1,5 @@
-"""Descriptor methods behind one registry: every ``--method`` of the tools and the node.
+"""
+Descriptor methods behind one registry: every ``--method`` of the tools and the node.
 
 A method turns windows of per-frame features (see :mod:`vdna_pr_ros.features`) into
 descriptors compared with L2, or (for matchers such as exact EMD or SeqSLAM) ranks map entries
@@ -85,7 +86,7 @@ class Method(abc.ABC):
         return per_neuron[:, self.neurons]
 
     def describe(self) -> dict:
-        """What a map must record to be searchable with this method (compatibility keys)."""
+        """Return what a map must record to be searchable with this method."""
         return {'method': self.name, 'selection': self.cfg.selection,
                 'calibration_id': self.calib['calibration_id'],
                 'backbone_id': self.calib['backbone_id'], 'bins': self.calib['bins']}
@@ -150,7 +151,8 @@ class ExactEmd(Method):
 
 
 class GlobalAvgPool(Method):
-    """Mean over positions of the last selected layer, averaged over the window's frames.
+    """
+    Mean over positions of the last selected layer, averaged over the window's frames.
 
     With ``--seq-len 1`` this is the single-frame GAP reference; with L > 1 its sequence mean.
     """

@@ -1,4 +1,5 @@
-"""DINOv2 ViT/14 backbone on HuggingFace transformers' ``Dinov2Model``.
+"""
+DINOv2 ViT/14 backbone on HuggingFace transformers' ``Dinov2Model``.
 
 Weights come from a HuggingFace-format folder, a hub id found in the local HF cache, or an
 official facebookresearch checkpoint (``dinov2_vitb14_pretrain.pth`` layout), which is converted
@@ -125,7 +126,8 @@ def how_to_get_weights(arch: str = 'vitb14') -> str:
 
 
 def official_to_hf(state: dict[str, torch.Tensor], naming: str = 'v5') -> dict[str, torch.Tensor]:
-    """Convert an official DINOv2 state dict to HF Dinov2Model keys (split qkv, rename).
+    """
+    Convert an official DINOv2 state dict to HF Dinov2Model keys (split qkv, rename).
 
     ``naming`` is ``'v5'`` (module names of transformers 5) or ``'hub'`` (the file layout of
     the facebook/dinov2-* hub repositories). Unknown keys are kept as they are so that the
@@ -425,7 +427,8 @@ def check_image_size(image_size) -> int:
 
 
 def resample_pos_embed(pos: torch.Tensor, side: int, registers: bool) -> torch.Tensor:
-    """Resample a (1, 1 + M*M, D) position embedding to a side x side grid as DINOv2 does.
+    """
+    Resample a (1, 1 + M*M, D) position embedding to a side x side grid as DINOv2 does.
 
     The official code uses bicubic resampling with scale factor (side + 0.1) / M and no
     antialias for the original models, and an exact size with antialias for the register
@@ -598,7 +601,8 @@ def write_random_hf_dinov2(directory, arch: str = 'vitb14', depth: int | None = 
                            hidden: int | None = None, seed: int = 0,
                            image_size: int = PRETRAIN_SIZE, registers: int = 0,
                            weights_format: str = 'safetensors') -> Path:
-    """Write a HF-format folder (hub file layout) holding the same random weights as above.
+    """
+    Write a HF-format folder (hub file layout) holding the same random weights as above.
 
     Same arguments give the same tensors as :func:`make_random_dinov2_checkpoint`.
     ``weights_format`` is ``'safetensors'`` (model.safetensors) or ``'bin'`` (pytorch_model.bin).

@@ -1,4 +1,5 @@
-"""Baseline descriptors and matchers; importing this package registers them as methods.
+"""
+Baseline descriptors and matchers; importing this package registers them as methods.
 
 ``seqvlad-calib`` and ``seqvlad-frozen`` (:mod:`.vlad`), ``seqslam`` (:mod:`.seqslam`).
 """

@@ -50,7 +50,8 @@ def _optional(values, count: int, what: str, shape_tail: tuple = ()) -> np.ndarr
 
 @dataclass
 class PlaceDataset:
-    """A map (reference) and a query image list with their ground truth.
+    """
+    A map (reference) and a query image list with their ground truth.
 
     ``ground_truth`` indexes query images -> map images. Optional per-image metadata:
     positions (UTM easting, northing in metres), frame ids (the frame index used for
@@ -107,7 +108,8 @@ class PlaceDataset:
 
     def positives(self, radius_m: float | None = None,
                   tolerance: int | None = None) -> GroundTruth:
-        """Return positives within ``radius_m`` metres or ``tolerance`` frames (give one).
+        """
+        Return positives within ``radius_m`` metres or ``tolerance`` frames (give one).
 
         Used for training (e.g. positives within 10 m, non-negatives within 25 m).
         """
@@ -126,7 +128,8 @@ class PlaceDataset:
 
     def ground_truth_for(self, query_indices: np.ndarray,
                          map_indices: np.ndarray) -> GroundTruth:
-        """Return the evaluation ground truth between subsets of queries and map images.
+        """
+        Return the evaluation ground truth between subsets of queries and map images.
 
         The indices pick one image per query / map entry (for windows: the window's last
         frame). The ground truth is rebuilt from positions or frame ids with the dataset's

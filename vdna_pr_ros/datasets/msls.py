@@ -1,4 +1,5 @@
-"""Mapillary Street-Level Sequences (MSLS), train/val part.
+"""
+Mapillary Street-Level Sequences (MSLS), train/val part.
 
 Layout: ``<root>/train_val/<city>/{database,query}/`` each with ``images/<key>.jpg``,
 ``postprocessed.csv`` (``key``, ``easting``, ``northing`` (UTM, m), ``night``,

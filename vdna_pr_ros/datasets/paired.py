@@ -1,4 +1,5 @@
-"""Paired-traversal datasets: frame ``i`` of one traversal shows the place of frame ``i``.
+"""
+Paired-traversal datasets: frame ``i`` of one traversal shows the place of frame ``i``.
 
 Gardens Point Walking (``day_left`` / ``day_right``, ``Image000.jpg``..: same index = same
 place) and Nordland (one folder per season, same file name = same place). Ground truth
@@ -54,7 +55,8 @@ def _frame_number(path: Path) -> int:
 def load_paired_by_name(map_dir: str | Path, query_dir: str | Path, tolerance: int,
                         name: str, frame_range: tuple[int, int] | None = None
                         ) -> PlaceDataset:
-    """Pair two image folders by file name, keeping the names present in both.
+    """
+    Pair two image folders by file name, keeping the names present in both.
 
     ``frame_range`` = (first, last), inclusive, keeps the files whose name ends in a
     number within it (e.g. ``(0, 19040)`` for Nordland's suggested training part).

@@ -1,4 +1,5 @@
-"""Oxford RobotCar style runs: images named by timestamp plus a GPS/INS CSV.
+"""
+Oxford RobotCar style runs: images named by timestamp plus a GPS/INS CSV.
 
 Layout of one run (the RobotCar SDK's): ``<run>/stereo/centre/<timestamp>.png`` with
 ``timestamp`` in microseconds (UNIX epoch), and ``<run>/gps/ins.csv`` (or ``gps.csv``)

@@ -1,4 +1,5 @@
-"""Datasets whose file names carry UTM positions: ``@easting@northing@zone@...@.jpg``.
+"""
+Datasets whose file names carry UTM positions: ``@easting@northing@zone@...@.jpg``.
 
 This is the layout of the visual geo-localization benchmark releases of Pittsburgh 30k /
 250k, St Lucia, Tokyo 24/7 and others: ``<root>/images/<split>/{database,queries}/``,

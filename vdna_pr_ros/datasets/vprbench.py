@@ -1,4 +1,5 @@
-"""VPR-Bench dataset folders: ``<root>/ref/``, ``<root>/query/``, ``ground_truth_new.npy``.
+"""
+VPR-Bench dataset folders: ``<root>/ref/``, ``<root>/query/``, ``ground_truth_new.npy``.
 
 ``ground_truth_new.npy`` is a pickled object array of rows ``[query_index, [ref indices]]``
 indexing the images of ``query/`` and ``ref/`` in their (numeric) name order.

@@ -1,4 +1,5 @@
-"""Place-recognition ground truth: for each query, the map indices that show the same place.
+"""
+Place-recognition ground truth: for each query, the map indices that show the same place.
 
 Format: :class:`GroundTruth` holds the positives in compressed sparse row (CSR) form:
 ``indices[indptr[q]:indptr[q + 1]]`` are the positive map indices of query ``q`` (int64,
@@ -108,7 +109,7 @@ class GroundTruth:
 
     @property
     def num_queries(self) -> int:
-        """Number of queries."""
+        """Return the number of queries."""
         return int(self.indptr.size - 1)
 
     def __len__(self) -> int:
@@ -124,7 +125,7 @@ class GroundTruth:
 
     @property
     def counts(self) -> np.ndarray:
-        """Number of positives per query, shape (num_queries,)."""
+        """Return the number of positives per query, shape (num_queries,)."""
         return np.diff(self.indptr)
 
     @property
@@ -134,12 +135,12 @@ class GroundTruth:
 
     @property
     def num_with_positive(self) -> int:
-        """Number of queries with at least one positive."""
+        """Return the number of queries with at least one positive."""
         return int(np.count_nonzero(self.has_positive))
 
     @property
     def num_without_positive(self) -> int:
-        """Number of queries without any positive."""
+        """Return the number of queries without any positive."""
         return self.num_queries - self.num_with_positive
 
     def as_lists(self) -> list[np.ndarray]:
@@ -152,7 +153,8 @@ class GroundTruth:
         return rows, self.indices.copy()
 
     def contains(self, query_idx: np.ndarray, map_idx: np.ndarray) -> np.ndarray:
-        """Return, element-wise, whether ``map_idx`` is a positive of ``query_idx``.
+        """
+        Return, element-wise, whether ``map_idx`` is a positive of ``query_idx``.
 
         The arrays broadcast against each other; map indices outside the map (such as the
         -1 padding of a search that returned fewer than k results) are never positive.
@@ -171,7 +173,8 @@ class GroundTruth:
 
     def subset(self, queries: np.ndarray | None = None,
                map_entries: np.ndarray | None = None) -> 'GroundTruth':
-        """Restrict to some queries and/or map entries, renumbering both in the given order.
+        """
+        Restrict to some queries and/or map entries, renumbering both in the given order.
 
         ``queries`` and ``map_entries`` are index arrays into this ground truth (e.g. the
         last frame of each query / map window); positives outside ``map_entries`` drop out.
@@ -234,7 +237,8 @@ def _int_vector(values: np.ndarray, what: str) -> np.ndarray:
 
 def gt_from_frame_tolerance(query_frame_ids: np.ndarray, map_frame_ids: np.ndarray,
                             tolerance: int) -> GroundTruth:
-    """Make map entry ``m`` a positive of query ``q`` when ``|q_id - m_id| <= tolerance``.
+    """
+    Make map entry ``m`` a positive of query ``q`` when ``|q_id - m_id| <= tolerance``.
 
     The ids are the underlying frame indices of the entries (for windows: the index of the
     window's last frame), so a map and queries built with other window lengths or keyframe
@@ -300,7 +304,8 @@ def _brute_pairs(q, m, r2, qg, mg) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _grid_pairs(q, m, radius, qg, mg) -> tuple[np.ndarray, np.ndarray] | None:
-    """Return (query, map) pairs within ``radius`` via a grid of radius-sized cells.
+    """
+    Return (query, map) pairs within ``radius`` via a grid of radius-sized cells.
 
     Only the 3 x 3 cells around each query are compared, in chunks of at most
     ``POSITION_CHUNK_ELEMENTS`` candidates. None when the cell keys would overflow int64.
@@ -344,7 +349,8 @@ def _grid_pairs(q, m, radius, qg, mg) -> tuple[np.ndarray, np.ndarray] | None:
 def gt_from_positions(query_xy: np.ndarray, map_xy: np.ndarray, radius_m: float,
                       query_groups: np.ndarray | None = None,
                       map_groups: np.ndarray | None = None) -> GroundTruth:
-    """Make map entries within ``radius_m`` metres (Euclidean, planar UTM) positives.
+    """
+    Make map entries within ``radius_m`` metres (Euclidean, planar UTM) positives.
 
     Positions are (n, 2) easting/northing arrays. Optional group labels (e.g. MSLS city
     names, whose UTM zones differ) restrict positives to entries of the same group. Pairs
@@ -390,7 +396,8 @@ def _vprbench_row(row, index: int, path: Path) -> tuple[int, np.ndarray]:
 
 def gt_from_vprbench_npy(path: str | Path, num_queries: int | None = None,
                          num_map: int | None = None) -> GroundTruth:
-    """Read a VPR-Bench ``ground_truth_new.npy``: rows of ``[query_index, [map indices]]``.
+    """
+    Read a VPR-Bench ``ground_truth_new.npy``: rows of ``[query_index, [map indices]]``.
 
     The file is a pickled object array, shape (num_queries, 2). Every query index
     0..num_queries-1 must appear exactly once. ``num_map`` defaults to the largest map
@@ -423,7 +430,8 @@ def gt_from_vprbench_npy(path: str | Path, num_queries: int | None = None,
 
 def gt_from_csv(path: str | Path, num_queries: int | None = None,
                 num_map: int | None = None) -> GroundTruth:
-    """Read a CSV of positive pairs with a header row naming ``query_index,map_index``.
+    """
+    Read a CSV of positive pairs with a header row naming ``query_index,map_index``.
 
     Extra columns are ignored. Queries that appear in no row have no positive;
     ``num_queries`` / ``num_map`` default to the largest index + 1.

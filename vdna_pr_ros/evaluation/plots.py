@@ -1,4 +1,5 @@
-"""PNG plots of evaluation results: Recall@N curves, PR curves, match thumbnail strips.
+"""
+PNG plots of evaluation results: Recall@N curves, PR curves, match thumbnail strips.
 
 Figures are drawn on matplotlib's Agg canvas directly (no pyplot state, no display), and
 written atomically.
@@ -132,7 +133,8 @@ def plot_match_strip(path: str | Path, ranked_indices: np.ndarray, gt: GroundTru
                      query_thumbs: Thumbnails, map_thumbs: Thumbnails,
                      num_success: int = 3, num_failure: int = 3,
                      title: str = '') -> Path:
-    """Draw rows of query | best match | a true positive for some successes and failures.
+    """
+    Draw rows of query | best match | a true positive for some successes and failures.
 
     Rows are picked evenly along the query order. The true positive shown is, for a
     failure, the best-ranked positive in the top k (else the middle positive); for a

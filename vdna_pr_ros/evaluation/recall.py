@@ -1,4 +1,5 @@
-"""Recall@N and precision-recall curves of a place-recognition ranking.
+"""
+Recall@N and precision-recall curves of a place-recognition ranking.
 
 Recall@N: a query is a success at N when one of its N best-ranked map entries is a
 positive. It is reported over two denominators: all queries (``recall_all_queries``) and
@@ -102,7 +103,8 @@ def is_correct(ranked_indices: np.ndarray, gt: GroundTruth) -> np.ndarray:
 
 def recall_at_n(ranked_indices: np.ndarray, gt: GroundTruth,
                 ns: Iterable[int] = RECALL_VALUES) -> RecallResult:
-    """Compute Recall@N for each N from a (queries, k) ranking, best match first.
+    """
+    Compute Recall@N for each N from a (queries, k) ranking, best match first.
 
     Negative indices (padding of a search that found fewer than k entries) never count.
     ``k`` must be at least ``min(max(ns), map size)``.

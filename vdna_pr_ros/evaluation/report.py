@@ -1,4 +1,5 @@
-"""Evaluation results files (JSON, versioned schema) and a plain-text summary table.
+"""
+Evaluation results files (JSON, versioned schema) and a plain-text summary table.
 
 Schema version 1 (:data:`SCHEMA_VERSION`); one JSON object per method and dataset:
 
@@ -136,7 +137,8 @@ def load_results_json(path: str | Path) -> dict:
 
 
 def format_table(results: dict | Sequence[dict], ns: Iterable[int] | None = None) -> str:
-    """Return a plain-text table: one row per results object, Recall@N in percent.
+    """
+    Return a plain-text table: one row per results object, Recall@N in percent.
 
     R@N columns use the queries with >= 1 positive as denominator; ``R@1 all`` uses all
     queries; ``AP`` is the PR-curve average precision.

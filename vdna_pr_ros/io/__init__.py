@@ -1,5 +1,6 @@
 # noqa: A005 (the package layout names this subpackage io)
-"""Image and bag input shared by the ROS node and the offline tools (no rclpy needed).
+"""
+Image and bag input shared by the ROS node and the offline tools (no rclpy needed).
 
 :mod:`.images` decodes message fields and files to HxWx3 uint8 RGB, :mod:`.sources` iterates
 frames of bags and image folders, :mod:`.poses` reads pose tracks, :mod:`.bag_writer` writes

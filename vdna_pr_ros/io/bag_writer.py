@@ -109,7 +109,8 @@ def write_image_bag(path: str | Path, frames: Iterable[tuple[int, np.ndarray]],
                     storage: str = 'sqlite3', encoding: str = 'rgb8', frame_id: str = 'camera',
                     poses: Iterable[Pose] | None = None, *, pose_topic: str = '/odom',
                     fmt: str = 'jpeg', overwrite: bool = False) -> int:
-    """Write ``(stamp_ns, rgb)`` frames as an image bag; return the number of frames written.
+    """
+    Write ``(stamp_ns, rgb)`` frames as an image bag; return the number of frames written.
 
     ``storage``: 'sqlite3' or 'mcap' (a ROS 2 bag folder at ``path``) or 'ros1' (a ``.bag``
     file, written with the ROS 1 Noetic typestore so that its definitions and MD5 sums are

@@ -23,7 +23,8 @@ def typestore(store: str = 'ROS2_JAZZY') -> Any:
 
 
 def bag_paths(path: str | Path) -> list[Path] | None:
-    """Return what AnyReader should open for ``path``, or None if it is not a bag.
+    """
+    Return what AnyReader should open for ``path``, or None if it is not a bag.
 
     A ``.db3``/``.mcap`` file that its folder's ``metadata.yaml`` lists opens the whole folder
     (all split files); a bare storage file is read on its own.

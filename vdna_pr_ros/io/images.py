@@ -1,4 +1,5 @@
-"""Decode ROS image messages and image files into HxWx3 uint8 RGB arrays, and encode them back.
+"""
+Decode ROS image messages and image files into HxWx3 uint8 RGB arrays, and encode them back.
 
 Functions take plain message fields (no rclpy), so the ROS node and the offline tools share one
 decoder. Every failure raises :class:`~vdna_pr_ros.errors.DecodeError` whose message names the
@@ -77,7 +78,8 @@ def _check_pixels(width: int, height: int, max_pixels: int, source: str) -> None
 def decode_raw(encoding: str, width: int, height: int, step: int,
                data: bytes | bytearray | memoryview | np.ndarray, is_bigendian: bool = False,
                source: str = '', *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode the fields of a ``sensor_msgs/msg/Image`` into an HxWx3 uint8 RGB array.
+    """
+    Decode the fields of a ``sensor_msgs/msg/Image`` into an HxWx3 uint8 RGB array.
 
     Rows may be padded (``step`` >= width * bytes per pixel); mono16 keeps its high byte
     (value >> 8), read in the byte order given by ``is_bigendian``. The result is a new
@@ -146,7 +148,8 @@ def _normalise(img: np.ndarray | None, source: str, max_pixels: int) -> np.ndarr
 
 def decode_compressed(fmt: str, data: bytes | bytearray | memoryview | np.ndarray,
                       source: str = '', *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode a ``sensor_msgs/msg/CompressedImage`` payload (JPEG/PNG) into HxWx3 uint8 RGB.
+    """
+    Decode a ``sensor_msgs/msg/CompressedImage`` payload (JPEG/PNG) into HxWx3 uint8 RGB.
 
     The container type is sniffed from the bytes; ``fmt`` only rejects ``compressedDepth``
     payloads, which carry a private header and depth values rather than an image.
@@ -166,7 +169,8 @@ def decode_compressed(fmt: str, data: bytes | bytearray | memoryview | np.ndarra
 
 
 def decode_message(msg: Any, source: str = '', *, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode an Image or CompressedImage message object (rclpy, rosbags or any look-alike).
+    """
+    Decode an Image or CompressedImage message object (rclpy, rosbags or any look-alike).
 
     Duck-typed on its fields (``encoding``/``width``/... or ``format``/``data``), so it needs
     no ROS import.
@@ -211,7 +215,8 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
 
 def encode_raw(rgb: np.ndarray, encoding: str, *, pad: int = 0,
                bigendian: bool = False) -> tuple[int, bytes]:
-    """Encode an RGB array as ``sensor_msgs/msg/Image`` data; return ``(step, data)``.
+    """
+    Encode an RGB array as ``sensor_msgs/msg/Image`` data; return ``(step, data)``.
 
     Grey encodings use the ITU-R 601 luma; mono16 stores grey * 257 so that >> 8 gives it back.
     ``pad`` extra bytes end each row (to exercise padded steps).

@@ -25,7 +25,8 @@ EARTH_RADIUS_M = 6_371_008.8
 
 @dataclass
 class PoseTrack:
-    """Timestamped positions (and optional orientations) sorted by stamp.
+    """
+    Timestamped positions (and optional orientations) sorted by stamp.
 
     ``stamps_ns``: (n,) int64; ``xyz``: (n, 3) float64 metres; ``quat``: (n, 4) float64 xyzw
     or None; ``max_gap_ns``: a lookup whose nearest pose is further away in time gets NaN.
@@ -96,7 +97,8 @@ def list_pose_topics(path: str | Path) -> dict[str, tuple[str, int]]:
 
 def read_bag_poses(path: str | Path, topic: str | None = None,
                    max_gap_s: float = 1.0) -> PoseTrack:
-    """Read a pose topic (Odometry, PoseStamped, PoseWithCovarianceStamped) from a bag.
+    """
+    Read a pose topic (Odometry, PoseStamped, PoseWithCovarianceStamped) from a bag.
 
     ``topic`` None picks the only pose topic; several raise :class:`SourceError` listing them.
     Stamps are header stamps, or the bag receive time where a header stamp is zero.
@@ -128,7 +130,8 @@ def _parse_stamp(header: list[str], row: dict[str, str]) -> int:
 
 
 def read_pose_csv(path: str | Path, max_gap_s: float = 1.0) -> PoseTrack:
-    """Read poses from a CSV file with a header row.
+    """
+    Read poses from a CSV file with a header row.
 
     Columns: ``stamp`` (seconds, float) or ``stamp_ns`` (integer nanoseconds), then either
     ``x,y`` with optional ``z`` and optional ``qx,qy,qz,qw`` (metres, xyzw), or ``lat,lon``

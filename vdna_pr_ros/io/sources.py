@@ -1,4 +1,5 @@
-"""Frames from ROS 2 / ROS 1 bags and image folders, with time windows and keyframe selection.
+"""
+Frames from ROS 2 / ROS 1 bags and image folders, with time windows and keyframe selection.
 
 :func:`open_source` detects the kind of input from its path and returns a re-iterable
 :class:`FrameSource` of :class:`Frame` tuples (HxWx3 uint8 RGB). Bad single images are skipped
@@ -85,7 +86,8 @@ class SourceStats:
 
 @dataclass(frozen=True)
 class Selection:
-    """Which frames to keep: a time window, then every N-th, then by time / distance gaps.
+    """
+    Which frames to keep: a time window, then every N-th, then by time / distance gaps.
 
     ``start_s`` / ``stop_s`` are seconds from the first frame's stamp (both inclusive); a
     pass stops reading at the first frame more than STOP_GRACE_S past ``stop_s``.
@@ -161,7 +163,8 @@ class _Selector:
 
 
 class FrameSource:
-    """A re-iterable sequence of :class:`Frame`; each pass re-reads the input once.
+    """
+    A re-iterable sequence of :class:`Frame`; each pass re-reads the input once.
 
     ``stats`` holds the counts of the latest (or current) pass; ``len()`` works when the
     number of frames is known without reading (no stamp-based selection on a bag).
@@ -362,7 +365,8 @@ def open_source(path: str | Path, topic: str | None = None, start_s: float | Non
                 every_metres: float = 0.0, poses: PoseTrack | str | Path | None = None,
                 skip_bad: bool = True, *, period_s: float = 0.0,
                 pose_topic: str | None = None, max_pixels: int = MAX_PIXELS) -> FrameSource:
-    """Open a bag (ROS 2 folder / .db3 / .mcap, or ROS 1 .bag) or an image folder as frames.
+    """
+    Open a bag (ROS 2 folder / .db3 / .mcap, or ROS 1 .bag) or an image folder as frames.
 
     ``topic`` None picks the only image topic of a bag. ``start_s``/``stop_s`` are seconds
     from the first frame (inclusive); ``every_n`` keeps every N-th frame of the window, then
