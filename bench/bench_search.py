@@ -75,7 +75,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help='per-component noise of queries around their entry (default 0.3)')
     p.add_argument('--rerank', type=int, default=100)
     p.add_argument('--reduce-dim', type=int, default=128)
-    p.add_argument('--nprobe', type=int, default=64)
+    p.add_argument('--nprobe', type=int, default=32)
+    p.add_argument('--projection', choices=('random', 'pca'), default='random')
     p.add_argument('--storage', choices=('auto', 'float32', 'float16'), default='auto')
     p.add_argument('--max-f32-gib', type=float, default=4.0,
                    help='with --storage auto, use float16 above this many GiB (default 4)')
@@ -121,11 +122,13 @@ def make_queries(n: int, dim: int, args: argparse.Namespace) -> tuple[np.ndarray
 def build_index(n: int, dim: int, storage: str, args: argparse.Namespace) -> SearchIndex:
     """Add the map place by place; the index trains inside the last add, on the whole map.
 
-    This is what ``MapDatabase.index()`` does with a complete map: PCA on ``pca_sample``
-    evenly spaced entries, k-means on every entry's reduced vector.
+    This is what ``MapDatabase.index()`` does with a complete map: the projection is centred
+    on (or, for PCA, fitted on) ``pca_sample`` evenly spaced entries; k-means runs on every
+    entry's reduced vector.
     """
     index = SearchIndex(dim, kind='approx', train_size=n, rerank=args.rerank,
-                        reduce_dim=args.reduce_dim, nprobe=args.nprobe, storage=storage)
+                        reduce_dim=args.reduce_dim, nprobe=args.nprobe, storage=storage,
+                        projection=args.projection)
     epp = args.entries_per_place
     n_places = -(-n // epp)
     places_per_chunk = max(1, (256 << 20) // (4 * dim * epp))
@@ -204,7 +207,8 @@ def run_config(n: int, dim: int, args: argparse.Namespace) -> list[dict]:
 def markdown(rows: list[dict], args: argparse.Namespace) -> str:
     """Format result rows as a Markdown table with a header line of settings."""
     head = (f'threads={args.threads}, k={args.k}, rerank={args.rerank}, '
-            f'reduce_dim={args.reduce_dim}, nprobe={args.nprobe}, '
+            f'projection={args.projection}, reduce_dim={args.reduce_dim}, '
+            f'nprobe={args.nprobe}, '
             f'entries/place={args.entries_per_place}, noise entry/query='
             f'{args.entry_noise}/{args.query_noise}, queries={args.queries}, '
             f'faiss {faiss.__version__}')

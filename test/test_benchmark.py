@@ -6,13 +6,17 @@ import json
 from pathlib import Path
 
 from conftest import require_shared
+import numpy as np
 import pytest
 import yaml
 
-from vdna_pr_ros.benchmark import run_benchmark
+from vdna_pr_ros.backbones import build_backbone
+from vdna_pr_ros.benchmark import DatasetBench, run_benchmark
+from vdna_pr_ros.benchmark_data import prepare_dataset
 from vdna_pr_ros.benchmark_report import write_outputs
 from vdna_pr_ros.benchmark_spec import bench_from_dict, load_bench
 from vdna_pr_ros.cli.bench import main
+from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError
 
 
@@ -88,6 +92,18 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert again['table']['GP tiny']['VDNA quantile']['recall'] == \
         cells['VDNA quantile']['recall']
     assert again['datasets']['GP tiny']['map_features_s'] < info['map_features_s']
+
+    # the shortcuts (sliced all-neuron quantile codes, count-free views) change no number
+    spec = load_bench(path)
+    run = prepare_dataset(spec, spec.datasets[0], build_backbone(spec.config.backbone))
+    bench = DatasetBench(run, 5)
+    for cfg in (DescriptorConfig(method='vdna-quantile', selection='-3:-1'),
+                DescriptorConfig(method='gap')):
+        method = bench.method(cfg)
+        fast, slow = bench.rank(method, 3, 2, 5), method.rank(run.map_feats, run.query_feats,
+                                                              3, 2, 5)
+        np.testing.assert_array_equal(fast[1], slow[1])
+        np.testing.assert_allclose(fast[0], slow[0], rtol=1e-5)
 
 
 def test_bench_cli_reports_config_errors(tmp_path, capsys):

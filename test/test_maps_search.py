@@ -66,11 +66,12 @@ def test_flat_matches_numpy_brute_force(data):
     assert len(index) == index.ntotal == 3000 and index.dim == DIM
 
 
-def test_approx_agrees_with_exact_and_adds_incrementally(data):
+@pytest.mark.parametrize('projection', ['random', 'pca'])
+def test_approx_agrees_with_exact_and_adds_incrementally(data, projection):
     """Approximate top-1 agrees with exact on >= 99% of queries; numbering survives training."""
     entries, queries, _ = data
     index = SearchIndex(DIM, kind='approx', train_size=1000, reduce_dim=64, nprobe=8,
-                        retrain_growth=None)
+                        retrain_growth=None, projection=projection)
     for chunk in np.array_split(entries, 5):  # trains during the second add
         index.add(chunk)
     assert index.is_approximate and index.ntotal == 3000 and index.cells == 30
@@ -192,6 +193,8 @@ def test_errors_are_clear():
         index.search(np.zeros((1, 12), np.float32), 1)
     with pytest.raises(ConfigError, match='k must be an integer >= 1, got 0'):
         index.search(np.zeros((1, DIM), np.float32), 0)
+    with pytest.raises(ConfigError, match="projection 'svd' is unknown"):
+        SearchIndex(DIM, projection='svd')
     with pytest.raises(ConfigError, match="kind 'ivf' is unknown"):
         SearchIndex(DIM, kind='ivf')
     with pytest.raises(ConfigError, match="'flat' SearchIndex has nothing to train"):

@@ -7,17 +7,21 @@ Index kinds (``SearchIndex(kind=...)``):
     ``storage='float16'`` (any kind) a float16 ``faiss.IndexScalarQuantizer``, whose search
     is exact for the float16-rounded vectors and whose memory is half.
 ``approx``
-    Once ``train_size`` entries exist: a PCA projection to ``reduce_dim`` dimensions, an
+    Once ``train_size`` entries exist: a linear projection to ``reduce_dim`` dimensions, an
     inverted file (``faiss.IndexIVFFlat``, ``nlist`` k-means cells, ``nprobe`` visited) over
     the reduced vectors proposes ``rerank`` candidates, and ``faiss.IndexRefine`` re-ranks
-    them with exact L2 against the stored full vectors. Training is deterministic: the PCA
-    uses an evenly spaced sample of ``pca_sample`` entries and a randomized range finder with
-    a fixed seed, k-means (on every entry's reduced vector) a fixed seed. Until
-    ``train_size`` entries exist the index is exact and flat. Later entries are projected
-    and assigned with the model fitted at training time, and the model is refitted on all
-    entries whenever the index has grown ``retrain_growth``-fold since (default 2; None:
-    never), so the cell count keeps up with the map; each refit pauses ``add`` for about
-    one build (tens of seconds at 100k x 36864).
+    them with exact L2 against the stored full vectors. The projection is ``'random'``
+    (default: a seeded random orthonormal matrix, centred on the sample mean; it treats
+    entries unlike the training sample, e.g. a map growing into new areas, as well as the
+    sample, and keeps the cells balanced) or ``'pca'`` (fitted on ``pca_sample`` evenly
+    spaced entries with a seeded randomized range finder; better when the descriptors'
+    variance lies in few directions, but entries outside the sample's span project short and
+    crowd a few cells). Training is deterministic: fixed seeds for the projection and for
+    k-means, which runs on every entry's reduced vector. Until ``train_size`` entries exist
+    the index is exact and flat. Later entries are projected and assigned with the model
+    fitted at training time, and the model is refitted on all entries whenever the index has
+    grown ``retrain_growth``-fold since (default 2; None: never), so the cell count keeps up
+    with the map; each refit pauses ``add`` for about one build (a minute at 100k x 36864).
 ``auto``
     ``flat`` below ``auto_threshold`` entries, then switches to ``approx`` (a one-off training
     pass over every entry stored so far).
@@ -50,9 +54,10 @@ LOG = logging.getLogger(__name__)
 
 KINDS = ('auto', 'flat', 'approx')
 STORAGES = ('float32', 'float16')
+PROJECTIONS = ('pca', 'random')
 #: Bytes of full vectors handled at once when copying or projecting stored entries.
 _CHUNK_BYTES = 256 << 20
-#: Fixed seeds: the PCA's random range finder and faiss' k-means.
+#: Fixed seeds: the random projection / PCA range finder, and faiss' k-means.
 PCA_SEED = 0
 KMEANS_SEED = 1234
 
@@ -144,6 +149,21 @@ def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0,
     return mean, np.ascontiguousarray(comps)
 
 
+def random_projection(sample: np.ndarray, out_dim: int,
+                      seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Return ``(sample mean, orthonormal random components (r, d))``, r = min(out_dim, d).
+
+    Data-independent apart from the centring, so entries unlike the sample (a map that grows
+    into new areas) are reduced as faithfully as the sample itself.
+    """
+    sample = np.asarray(sample, dtype=np.float32)
+    mean = sample.mean(axis=0, dtype=np.float64).astype(np.float32)
+    dim = sample.shape[1]
+    gauss = np.random.default_rng(seed).standard_normal((dim, min(out_dim, dim)),
+                                                        dtype=np.float32)
+    return mean, np.ascontiguousarray(_orthonormalise(gauss).T)
+
+
 def _linear_transform(mean: np.ndarray, comps: np.ndarray) -> faiss.LinearTransform:
     """Build a trained faiss transform computing ``comps @ (x - mean)``."""
     out_dim, in_dim = comps.shape
@@ -159,8 +179,9 @@ class SearchIndex:
 
     def __init__(self, dim: int, kind: str = 'auto', auto_threshold: int = 20000,
                  rerank: int = 100, *, reduce_dim: int = 128, train_size: int = 2048,
-                 pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 64,
-                 storage: str = 'float32', retrain_growth: float | None = 2.0) -> None:
+                 pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 32,
+                 storage: str = 'float32', retrain_growth: float | None = 2.0,
+                 projection: str = 'random') -> None:
         """Create an empty index for ``dim``-dimensional descriptors.
 
         ``nlist`` None picks ``min(4 sqrt(n), n / 39)`` cells for the n entries present at
@@ -170,6 +191,10 @@ class SearchIndex:
             raise ConfigError(f'search index kind {kind!r} is unknown; expected one of {KINDS}')
         if storage not in STORAGES:
             raise ConfigError(f'index storage {storage!r} is unknown; expected one of {STORAGES}')
+        if projection not in PROJECTIONS:
+            raise ConfigError(f'projection {projection!r} is unknown; expected one of '
+                              f'{PROJECTIONS}')
+        self.projection = projection
         if retrain_growth is not None and not (
                 isinstance(retrain_growth, (int, float)) and retrain_growth > 1):
             raise ConfigError(f'retrain_growth must be None or > 1, got {retrain_growth!r}')
@@ -295,7 +320,10 @@ class SearchIndex:
                                f'descriptor(s); it needs at least 2')
         rows = np.unique(np.linspace(0, len(sample) - 1, min(len(sample), self.pca_sample))
                          .round().astype(np.int64))
-        mean, comps = fit_pca(sample[rows], min(self.reduce_dim, len(rows) - 1), PCA_SEED)
+        if self.projection == 'pca':
+            mean, comps = fit_pca(sample[rows], min(self.reduce_dim, len(rows) - 1), PCA_SEED)
+        else:
+            mean, comps = random_projection(sample[rows], self.reduce_dim, PCA_SEED)
         transform = _linear_transform(mean, comps)
         reduced = []
         for chunk, is_new in self._chunks(new):
