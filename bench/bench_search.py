@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Benchmark map search: single-query latency and top-1 agreement, exact flat vs approximate.
+"""
+Benchmark map search: single-query latency and top-1 agreement, exact flat vs approximate.
 
 Synthetic descriptors resemble VDNA-PR codes: ``dim / 4`` neurons, each an L2-normalised 4-d
 code. Places are random codes; every place yields ``--entries-per-place`` consecutive map
@@ -120,7 +121,8 @@ def make_queries(n: int, dim: int, args: argparse.Namespace) -> tuple[np.ndarray
 
 
 def build_index(n: int, dim: int, storage: str, args: argparse.Namespace) -> SearchIndex:
-    """Add the map place by place; the index trains inside the last add, on the whole map.
+    """
+    Add the map place by place; the index trains inside the last add, on the whole map.
 
     This is what ``MapDatabase.index()`` does with a complete map: the projection is centred
     on (or, for PCA, fitted on) ``pca_sample`` evenly spaced entries; k-means runs on every

@@ -6,6 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 export FASTDDS_BUILTIN_TRANSPORTS=SHM ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# idle OpenMP threads (faiss, torch) must not spin on a shared 2-core machine
+export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 export ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-42}
 set +u
 source .venv/bin/activate

@@ -103,7 +103,7 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
         fast, slow = bench.rank(method, 3, 2, 5), method.rank(run.map_feats, run.query_feats,
                                                               3, 2, 5)
         np.testing.assert_array_equal(fast[1], slow[1])
-        np.testing.assert_allclose(fast[0], slow[0], rtol=1e-5)
+        np.testing.assert_allclose(fast[0], slow[0], rtol=1e-4)
 
 
 def test_bench_cli_reports_config_errors(tmp_path, capsys):

@@ -158,7 +158,7 @@ class MapConfig:
     every_seconds: float = 0.0
     #: Minimum metres between map entries when poses exist (0 = off).
     every_metres: float = 0.0
-    #: ``flat`` (exact), ``ivf`` (approximate + exact re-ranking) or ``auto``.
+    #: ``flat`` (exact), ``approx`` (reduced-dim IVF shortlist + exact re-ranking) or ``auto``.
     index: str = 'auto'
     #: Entries above which ``auto`` switches to the approximate index.
     auto_threshold: int = 20000

@@ -2,9 +2,12 @@
 
 from vdna_pr_ros.maps.map_db import (
     EntryMeta, MAP_FORMAT_VERSION, MAP_KIND, MapDatabase, MapEntry, plain_config)
-from vdna_pr_ros.maps.search import as_descriptor_matrix, fit_pca, KINDS, SearchIndex, STORAGES
+from vdna_pr_ros.maps.search import (
+    as_descriptor_matrix, fit_pca, KINDS, PROJECTIONS, random_projection, SearchIndex,
+    STORAGES)
 
 __all__ = [
     'EntryMeta', 'KINDS', 'MAP_FORMAT_VERSION', 'MAP_KIND', 'MapDatabase', 'MapEntry',
-    'STORAGES', 'SearchIndex', 'as_descriptor_matrix', 'fit_pca', 'plain_config',
+    'PROJECTIONS', 'STORAGES', 'SearchIndex', 'as_descriptor_matrix', 'fit_pca',
+    'plain_config', 'random_projection',
 ]

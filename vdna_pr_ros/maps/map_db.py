@@ -1,4 +1,5 @@
-"""Map database: one descriptor per window of frames, its metadata, and a lazily built index.
+"""
+Map database: one descriptor per window of frames, its metadata, and a lazily built index.
 
 File format (one file, written atomically by :func:`vdna_pr_ros.artefacts.save_artefact`, i.e.
 ``torch.save`` of ``{'meta': ..., 'tensors': ...}``; read back with ``weights_only=True``):
@@ -180,7 +181,7 @@ class MapDatabase:
 
     @property
     def descriptor_config(self) -> dict:
-        """A copy of the descriptor configuration the map was built with."""
+        """Return a copy of the descriptor configuration the map was built with."""
         return plain_config(self._config)
 
     @property
@@ -278,7 +279,8 @@ class MapDatabase:
     def extend(self, descriptors: Any, stamps_ns: Any, source: str | Sequence[str] = '',
                topic: str | Sequence[str] = '', frame_names: Any = None,
                frame_indices: Any = None, poses: Any = None) -> range:
-        """Add n entries at once; arrays are (n, dim), (n, seq_len) and (n, 7); return indices.
+        """
+        Add n entries at once; arrays are (n, dim), (n, seq_len) and (n, 7); return indices.
 
         ``source``/``topic``: one string for all entries or one per entry. ``frame_names``,
         ``frame_indices`` and ``poses`` may be None (unknown); pose rows may be NaN.
@@ -344,7 +346,8 @@ class MapDatabase:
     # -- search -----------------------------------------------------------------------------
     def index(self, kind: str = 'auto', auto_threshold: int = 20000, rerank: int = 100,
               **options: Any) -> SearchIndex:
-        """Return the :class:`SearchIndex` over the map, built on first use, kept in sync.
+        """
+        Return the :class:`SearchIndex` over the map, built on first use, kept in sync.
 
         Calling again with other settings rebuilds it. ``options`` go to SearchIndex; the
         index keeps its own copy of the vectors, so for very large maps pass
@@ -367,7 +370,8 @@ class MapDatabase:
 
     # -- compatibility, saving, loading -----------------------------------------------------
     def check_compatible(self, expected: dict, where: str = '') -> None:
-        """Raise IncompatibleArtefactError listing every key of ``expected`` the map differs in.
+        """
+        Raise IncompatibleArtefactError listing every key of ``expected`` the map differs in.
 
         Only keys present in ``expected`` are compared; keys only the map has are ignored.
         """

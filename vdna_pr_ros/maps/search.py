@@ -1,4 +1,5 @@
-"""L2 nearest-neighbour search over map descriptors, exact or approximate with exact re-ranking.
+"""
+L2 nearest-neighbour search over map descriptors, exact or approximate with exact re-ranking.
 
 Index kinds (``SearchIndex(kind=...)``):
 
@@ -103,7 +104,8 @@ def as_descriptor_matrix(x: Any, dim: int, what: str = 'descriptors') -> np.ndar
 
 
 def _orthonormalise(y: np.ndarray) -> np.ndarray:
-    """Return an orthonormal basis of the columns of ``y`` (eigen-QR, applied twice).
+    """
+    Return an orthonormal basis of the columns of ``y`` (eigen-QR, applied twice).
 
     Only a small (k, k) eigendecomposition runs in LAPACK: multi-threaded LAPACK QR/SVD calls
     on tall matrices are very slow on shared, oversubscribed CPUs, GEMMs are not.
@@ -117,7 +119,8 @@ def _orthonormalise(y: np.ndarray) -> np.ndarray:
 
 def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0,
             power_iters: int = 3) -> tuple[np.ndarray, np.ndarray]:
-    """Fit a PCA on ``sample`` (m, d); return ``(mean (d,), components (r, d))``, r <= out_dim.
+    """
+    Fit a PCA on ``sample`` (m, d); return ``(mean (d,), components (r, d))``, r <= out_dim.
 
     Uses a randomized range finder (Halko et al.) with a fixed ``seed`` and ``power_iters``
     power iterations, so the result is reproducible and costs O(m d out_dim). Each
@@ -151,7 +154,8 @@ def fit_pca(sample: np.ndarray, out_dim: int, seed: int = 0,
 
 def random_projection(sample: np.ndarray, out_dim: int,
                       seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Return ``(sample mean, orthonormal random components (r, d))``, r = min(out_dim, d).
+    """
+    Return ``(sample mean, orthonormal random components (r, d))``, r = min(out_dim, d).
 
     Data-independent apart from the centring, so entries unlike the sample (a map that grows
     into new areas) are reduced as faithfully as the sample itself.
@@ -182,7 +186,8 @@ class SearchIndex:
                  pca_sample: int = 2048, nlist: int | None = None, nprobe: int = 32,
                  storage: str = 'float32', retrain_growth: float | None = 2.0,
                  projection: str = 'random') -> None:
-        """Create an empty index for ``dim``-dimensional descriptors.
+        """
+        Create an empty index for ``dim``-dimensional descriptors.
 
         ``nlist`` None picks ``min(4 sqrt(n), n / 39)`` cells for the n entries present at
         training time (faiss' k-means wants >= 39 points per cell).
@@ -227,7 +232,7 @@ class SearchIndex:
 
     @property
     def ntotal(self) -> int:
-        """Number of entries."""
+        """Return the number of entries."""
         return int(self._exact.ntotal)
 
     def __len__(self) -> int:
@@ -266,7 +271,8 @@ class SearchIndex:
             _faiss_call('add descriptors to the flat index', lambda: self._exact.add(x))
 
     def train(self, sample: Any | None = None) -> None:
-        """Switch to the approximate index now, fitting its PCA on ``sample`` (n, dim).
+        """
+        Switch to the approximate index now, fitting its PCA on ``sample`` (n, dim).
 
         Without ``sample``, an evenly spaced sample of the stored entries is used. Entries
         already stored are indexed; later :meth:`add` calls go straight to the trained index.
@@ -364,7 +370,8 @@ class SearchIndex:
     # -- searching --------------------------------------------------------------------------
     def search(self, queries: Any, k: int, max_entry: int | None = None,
                exact: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Return the ``k`` nearest entries of each query: ``(distances, indices)``, (q, k) each.
+        """
+        Return the ``k`` nearest entries of each query: ``(distances, indices)``, (q, k) each.
 
         Distances are true L2 (not squared), float32, ascending; indices int64, padded with
         -1 (distance ``inf``) when fewer than ``k`` entries are admissible. ``max_entry``
@@ -397,7 +404,8 @@ class SearchIndex:
 
     def _approx_params(self, k: int, limit: int, sel: faiss.IDSelector | None,
                        ) -> faiss.SearchParameters | None:
-        """Return search parameters for the approximate index, or None where exact is cheaper.
+        """
+        Return search parameters for the approximate index, or None where exact is cheaper.
 
         Hidden entries still occupy the visited cells, so ``nprobe`` grows with the hidden
         fraction; once that reaches every cell (or few entries remain) the exact store is
