@@ -209,7 +209,7 @@ class NodeConfig:
     diagnostics_period: float = 1.0
     #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.
     max_image_pixels: int = 50_000_000
-    #: Map search: flat (exact), approx (PCA + HNSW + exact re-ranking) or auto.
+    #: Map search: flat (exact), approx (IVF shortlist + exact re-ranking) or auto.
     index: str = 'auto'
     #: With index auto: entries from which the approximate index is used (trained once).
     index_approx_above: int = 5000
