@@ -26,7 +26,7 @@ train:
   cache_dir: runs/cache
   calibration_every: 8
   out_dir: runs/train_nordland
-  epochs: 8
+  epochs: 3
   triplets_per_epoch: 1000
   pretrain_steps: 200   # EMD-geometry warm start of E (see vdna_pr_ros/training/trainer.py)
   pretrain_pairs: 16

@@ -5,7 +5,8 @@ describes them with the current model and forms one triplet per query: its neare
 its ``negatives_per_triplet`` nearest valid negatives among the candidates. The
 ``keep_hardest`` triplets of the previous cache with the highest last-measured loss are carried
 over. The cache is trained on for ``refresh_every`` triplets (or until each of its triplets has
-been used once, when it is smaller) and then refreshed.
+been used once, when it is smaller) and then refreshed. ``negatives_from_top`` > 0 draws the
+negatives at random among that many hardest instead (a softer mining, not the paper's).
 """
 
 from __future__ import annotations
@@ -97,7 +98,7 @@ class MiningCache:
         lookup = np.full(n_windows, -1, dtype=np.int64)
         lookup[needed] = np.arange(needed.size)
         fresh = self._mine(queries, pool, pos_lists, desc, lookup)
-        keep = self._hardest(self.triplets, cfg.keep_hardest)
+        keep = self.hardest(self.triplets, cfg.keep_hardest)
         self.triplets = Triplets.concat([fresh, keep])
         self._order = self.rng.permutation(len(self.triplets))
         self._used = 0
@@ -109,7 +110,8 @@ class MiningCache:
         return self.triplets
 
     @staticmethod
-    def _hardest(triplets: Triplets, count: int) -> Triplets:
+    def hardest(triplets: Triplets, count: int) -> Triplets:
+        """Return the ``count`` triplets with the highest last-measured loss, marked kept."""
         if count == 0 or len(triplets) == 0:
             return _empty(triplets.negatives.shape[1])
         order = np.argsort(-triplets.loss, kind='stable')[:count]

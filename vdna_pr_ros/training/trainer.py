@@ -3,10 +3,15 @@
 Each step reads a batch of triplets' window histograms from the caches, restricted to a random
 subset of ``neurons_per_step`` neurons: E is shared by all neurons, so its gradient from a random
 subset is an unbiased, much cheaper estimate of the full one, and W uses only the subset's
-columns. Mining follows :mod:`vdna_pr_ros.training.mining`. After every epoch the model is
-validated (Recall@1/5 of held-out windows) and saved; the best epoch by
-``select_by`` is kept as ``best.pt``, the latest as ``last.pt`` (used by ``resume``). A
-non-finite loss stops training early with the reason; the best checkpoint so far stays valid.
+columns. Mining follows :mod:`vdna_pr_ros.training.mining`. Two additions to the paper, both
+off by default and on in ``config/train_nordland.yaml``: an EMD-geometry warm start of E
+(:meth:`Trainer.pretrain`) and a scale-invariant margin (``scale_invariant``), because on the
+weak 64x32 Nordland features the hardest negatives are closer than the positive on average and
+the plain loss is minimised by shrinking every distance (collapse). After every epoch the model
+is validated (Recall@1/5 of held-out windows) and saved; the best epoch by ``select_by`` is kept
+as ``best.pt`` (epoch 0 = before triplet training), the latest as ``last.pt`` (used by
+``resume``). A non-finite loss stops training early with the reason; the best checkpoint so far
+stays valid.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ from vdna_pr_ros.errors import ConfigError, TrainingError
 from vdna_pr_ros.evaluation.ground_truth import gt_from_frame_tolerance, gt_from_positions
 from vdna_pr_ros.evaluation.recall import recall_at_n
 from vdna_pr_ros.training.labels import TripletLabels
-from vdna_pr_ros.training.mining import MiningCache
+from vdna_pr_ros.training.mining import MiningCache, Triplets
 from vdna_pr_ros.training.windows import WindowSet
 from vdna_pr_ros.vdna.calibration import Calibration
 from vdna_pr_ros.vdna.distances import emd_per_neuron
@@ -258,7 +263,7 @@ class Trainer:
                 if done >= total or reason:
                     break
         bar.close()
-        self.kept = MiningCache._hardest(cache.triplets, cfg.keep_hardest)
+        self.kept = MiningCache.hardest(cache.triplets, cfg.keep_hardest)
         self.encoder.eval()
         mean = float(np.concatenate(losses).mean()) if losses else float('nan')
         return mean, reason
@@ -318,7 +323,6 @@ class Trainer:
         self.checkpoint(with_state).save(path)
 
     def _restore(self, path: Path) -> None:
-        from vdna_pr_ros.training.mining import Triplets
         ckpt = EncoderCheckpoint.load(path)
         ckpt.check_compatible(self.calibration.meta(), 'training caches')
         if not ckpt.state:
