@@ -30,14 +30,10 @@ VIT_B_NEURONS = 12 * 768
 MOBILENET_NEURONS = 9344
 
 
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1000 * statistics.median(times)
+def _ms(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return 1000 * (time.perf_counter() - t0)
 
 
 def _histograms(n: int, bins: int, seed: int = 0) -> torch.Tensor:
@@ -72,20 +68,27 @@ def main(argv: list[str] | None = None) -> int:
         weights = make_random_dinov2_checkpoint(Path(tmp) / 'vitb14.pth', 'vitb14')
         vit = Dinov2Backbone(str(weights), arch='vitb14', image_size=224)
     image = [np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)]
+    vit.forward(image)  # warm-up
     rows = []
-    vit_ms = _median_ms(lambda: vit.forward(image), args.repeats)
-    rows.append(('DINOv2 ViT-B/14 forward, 1 image 224 px', vit_ms, ''))
     for name, encoder in _encoders(args.bins, args.checkpoint):
         for label, n in (('ViT-B', VIT_B_NEURONS), ('MobileNetV2', MOBILENET_NEURONS)):
             hist = _histograms(n, encoder.bins)
-            ms = _median_ms(lambda: encoder.encode(hist), args.repeats)
-            rows.append((f'{name}: one window, {n} {label} neurons', ms,
-                         f'{100 * ms / vit_ms:.1f} %'))
-        vit_ms = _median_ms(lambda: vit.forward(image), args.repeats)  # re-measure: load drifts
-        rows.append(('DINOv2 ViT-B/14 forward (again)', vit_ms, ''))
-    lines = [f'torch {torch.__version__}, {torch.get_num_threads()} threads', '',
-             '| what | ms (median) | vs ViT-B forward |', '|---|---|---|']
-    lines += [f'| {what} | {ms:.1f} | {ratio} |' for what, ms, ratio in rows]
+            encoder.encode(hist)  # warm-up
+            # interleaved: the load of a shared machine drifts, so each E timing is divided by
+            # a ViT forward timed right next to it and the median ratio is reported
+            vit_ms, enc_ms = [], []
+            for _ in range(args.repeats):
+                vit_ms.append(_ms(lambda: vit.forward(image)))
+                enc_ms.append(_ms(lambda: encoder.encode(hist)))
+            ratio = statistics.median(e / v for e, v in zip(enc_ms, vit_ms))
+            rows.append((f'{name}: one window, {n} {label} neurons',
+                         statistics.median(enc_ms), statistics.median(vit_ms),
+                         f'{100 * ratio:.1f} %'))
+    lines = [f'torch {torch.__version__}, {torch.get_num_threads()} threads; DINOv2 ViT-B/14 '
+             'forward of one 224 px image timed next to each E timing', '',
+             '| E encodes | E ms (median) | ViT-B forward ms (median) | E / forward (median) |',
+             '|---|---|---|---|']
+    lines += [f'| {what} | {ms:.1f} | {vit:.1f} | {ratio} |' for what, ms, vit, ratio in rows]
     text = '\n'.join(lines)
     print(text)
     if args.out:

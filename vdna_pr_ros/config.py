@@ -79,14 +79,14 @@ class EncoderConfig:
     code_dim: int = 4
     #: Output size of the linear training head W (paper: d = 128).
     head_dim: int = 128
-    #: Channel widths of the six conv layers.
-    channels: list[int] = field(default_factory=lambda: [8, 16, 16, 32, 32, 32])
+    #: Channel widths of the six conv layers (sized for the CPU budget, see encoder/model.py).
+    channels: list[int] = field(default_factory=lambda: [4, 8, 8, 16, 16, 16])
     #: Hidden sizes of the first two linear layers.
-    hidden: list[int] = field(default_factory=lambda: [64, 32])
+    hidden: list[int] = field(default_factory=lambda: [32, 16])
     #: Kernel sizes of the six conv layers; a 0 first entry means ceil(bins / 20) (patchify).
     kernels: list[int] = field(default_factory=lambda: [0, 3, 3, 3, 3, 3])
     #: Strides of the six conv layers; a 0 first entry means the first kernel size.
-    strides: list[int] = field(default_factory=lambda: [0, 2, 1, 2, 1, 1])
+    strides: list[int] = field(default_factory=lambda: [0, 2, 2, 1, 1, 1])
 
 
 @dataclass

@@ -11,25 +11,25 @@ tell places apart) and the cumulative distribution (1-D EMD is the L1 distance b
 the quantile/EMD geometry is one linear layer away). Both are fixed functions of the histogram.
 
 Why these sizes (budget: encoding all 9216 ViT-B neurons of one window <= 10 % of one
-ViT-B/14 224-px forward on this 2-core CPU; ``bench/bench_encoder.py`` measures both side by
-side). On this CPU small 1-D convolutions (``Conv1d`` with 8-32 channels) run ~4x slower than
-one matrix product of the same work, and elementwise passes over activations cost as much as the
-arithmetic, so E is sized by the floats it touches per neuron:
+ViT-B/14 224-px forward on this 2-core CPU; ``bench/bench_encoder.py`` times both interleaved).
+On this CPU small 1-D convolutions (``Conv1d`` with 4-32 channels) run ~4x slower than one
+matrix product of the same work, and each elementwise pass over the activations costs about as
+much as the arithmetic, so E is sized by the floats it touches per neuron (~590):
 
 * conv1 patchifies: kernel = stride = ceil(b / 20), so any bin count (100 here, 500 in the
   paper) becomes 20 positions after one layer and nothing after it grows with b. A
-  non-overlapping first layer is a learned linear map of each bin group; the conv layers after
-  it mix neighbouring groups.
-* conv2..conv6: kernel 3 (the smallest that mixes neighbours), strides 2, 1, 2, 1, 1 so that
-  the receptive field spans the whole histogram (20 -> 10 -> 5 positions) while widths grow
-  8 -> 16 -> 16 -> 32 -> 32 -> 32: the width doubles where the length halves, so every layer
-  holds 160 activations per neuron (a flat cost profile, no layer dominating).
-* linear 32*5 -> 64 -> 32 -> h.
+  non-overlapping first layer is a learned linear map of each bin group; the layers after it
+  mix neighbouring groups.
+* conv2..conv6: kernel 3 (the smallest that mixes neighbours), strides 2, 2, 1, 1, 1 so that
+  the receptive field spans the whole histogram (20 -> 10 -> 5 positions), widths
+  4 -> 8 -> 8 -> 16 -> 16 -> 16 (80, 80, 40, 80, 80, 80 activations per neuron).
+* linear 16*5 -> 32 -> 16 -> h. 5.5 k parameters in all.
 * Execution: each conv layer is unrolled into a dense matrix (scattered from its weights, so
-  gradients still reach ordinary conv weights) and E runs as nine GEMMs: 200x160, five 160x160,
-  160x64, 64x32, 32x4 = ~172 kMAC per neuron (~63 kMAC of true conv work), ~1.6 GMAC for a
-  9216-neuron window, ~1100 floats of activations per neuron. The first layer folds the CDF
-  view into its weights (the CDF is linear in the histogram), so E's input pass is one sqrt.
+  gradients still reach ordinary conv weights; cached between inference calls) and E runs as
+  nine GEMMs, ~45 kMAC per neuron, ~0.4 GMAC per 9216-neuron window. The first layer folds the
+  CDF view into its weights (the CDF is linear in the histogram), so the only input pass is one
+  sqrt. A first design with widths 8 -> 16 -> 16 -> 32 -> 32 -> 32 (21.6 k parameters, ~172
+  kMAC) measured 13-15 % of the forward and was cut down to this one.
 
 Layers are conv + ReLU without normalisation layers: batch statistics across neurons would make
 one neuron's code depend on the others, and the input views are already scaled to [0, 1].
@@ -175,11 +175,20 @@ class NeuronEncoder(nn.Module):
         flat = self._flat(hist)
         return self._run(flat, self.unrolled()).reshape(*hist.shape[:-1], self.code_dim)
 
+    def _inference_mats(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        # rebuilt only when a weight changed (an optimiser step bumps its version)
+        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        cached = self.__dict__.get('_mats_cache')
+        if cached is None or cached[0] != key:
+            cached = (key, [(m.detach(), b.detach()) for m, b in self.unrolled()])
+            self.__dict__['_mats_cache'] = cached
+        return cached[1]
+
     @torch.no_grad()
     def encode(self, hist: torch.Tensor, chunk: int = ENCODE_CHUNK) -> torch.Tensor:
         """Inference over any number of histograms, chunked to bound memory."""
         flat = self._flat(hist)
-        mats = self.unrolled()
+        mats = self._inference_mats()
         out = [self._run(flat[i:i + chunk], mats) for i in range(0, flat.shape[0], chunk)]
         return torch.cat(out).reshape(*hist.shape[:-1], self.code_dim)
 
