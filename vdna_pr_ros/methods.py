@@ -46,7 +46,8 @@ def iter_windows(feats: TraverseFeatures, seq_len: int,
         raise ConfigError(f'the traverse has {n} frames, fewer than one window of {seq_len}')
     for start in range(0, n - seq_len + 1, chunk):
         stop = min(start + chunk, n - seq_len + 1)
-        frames = torch.from_numpy(np.asarray(feats.counts[start:stop + seq_len - 1]))
+        # a copy: caches are read-only memory maps, torch wants writable arrays
+        frames = torch.from_numpy(np.array(feats.counts[start:stop + seq_len - 1]))
         csum = torch.cumsum(frames.to(torch.int32), dim=0)
         csum = torch.cat([torch.zeros_like(csum[:1]), csum])
         counts = csum[seq_len:] - csum[:-seq_len]
