@@ -1,4 +1,5 @@
-"""Methods x datasets benchmark: one backbone pass per traverse feeds every method.
+"""
+Methods x datasets benchmark: one backbone pass per traverse feeds every method.
 
 For each dataset the map traverse is calibrated (or a calibration file is loaded) and both
 traverses' features are extracted once (:mod:`vdna_pr_ros.benchmark_data`); every method of
@@ -308,7 +309,8 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
 
 def with_overrides(spec: BenchSpec, checkpoints: dict[str, str],
                    calibration: str = '') -> BenchSpec:
-    """Give each method name's rows (and the layer study) a checkpoint file.
+    """
+    Give each method name's rows (and the layer study) a checkpoint file.
 
     ``calibration`` (optional) replaces every dataset's calibration: a trained encoder only
     accepts features binned with the calibration it was trained with.

@@ -1,4 +1,5 @@
-"""Benchmark inputs: per-dataset calibration and cached features of frame ranges.
+"""
+Benchmark inputs: per-dataset calibration and cached features of frame ranges.
 
 Caches live under ``cache_dir/<dataset>/``: ``calibration-<source>-<digest>.pt`` (when the
 dataset has no calibration file) and one :class:`~vdna_pr_ros.features.TraverseFeatures` folder

@@ -1,4 +1,5 @@
-"""Benchmark outputs: Markdown tables (paper Tables I-III), a JSON file and the layer plot.
+"""
+Benchmark outputs: Markdown tables (paper Tables I-III), a JSON file and the layer plot.
 
 ``table.md``: rows = methods, columns = datasets, each R@1 and R@5 (percent, over queries with
 a positive), plus the descriptor size per window; ``n/a [k]`` cells point to the reason under

@@ -1,4 +1,5 @@
-"""The benchmark YAML: which methods run on which datasets, and the two studies.
+"""
+The benchmark YAML: which methods run on which datasets, and the two studies.
 
 Layout (every key but ``datasets`` and ``methods`` optional)::
 

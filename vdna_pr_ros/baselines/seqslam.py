@@ -1,4 +1,5 @@
-"""SeqSLAM (Milford and Wyeth 2012): sequence matching of tiny patch-normalised frames.
+"""
+SeqSLAM (Milford and Wyeth 2012): sequence matching of tiny patch-normalised frames.
 
 Each frame's RGB thumbnail becomes a 64 x 32 grey image normalised per 8 x 8 patch (zero mean,
 unit standard deviation). The difference matrix holds the mean absolute difference between every
@@ -75,7 +76,8 @@ def enhance_contrast(diff: torch.Tensor, window: int = CONTRAST_WINDOW) -> torch
 
 def sequence_scores(enhanced: torch.Tensor, ds: int,
                     velocities: tuple[float, ...] = VELOCITIES) -> torch.Tensor:
-    """(M, Q - ds + 1) best line score of every map frame for every query window of ``ds``.
+    """
+    (M, Q - ds + 1) best line score of every map frame for every query window of ``ds``.
 
     Column q is the query window ending at query frame q + ds - 1.
     """

@@ -1,4 +1,5 @@
-"""Training of the ``seqvlad-frozen`` NetVLAD head with the project's mining.
+"""
+Training of the ``seqvlad-frozen`` NetVLAD head with the project's mining.
 
 The project's :class:`~vdna_pr_ros.training.trainer.Trainer` is built around the VDNA-PR
 encoder (it reads window histograms and owns E and W), so it cannot host this model; this
@@ -156,7 +157,7 @@ def _epoch(model, route, labels, opt, cfg: TrainConfig, epoch: int, kept,
                 break
     bar.close()
     mean = float(np.concatenate(losses).mean()) if losses else float('nan')
-    return mean, MiningCache._hardest(cache.triplets, cfg.keep_hardest), reason
+    return mean, MiningCache.hardest(cache.triplets, cfg.keep_hardest), reason
 
 
 def train_seqvlad(map_local: np.ndarray, query_local: np.ndarray, seq_len: int,

@@ -1,4 +1,5 @@
-"""SeqVLAD baselines over the local features of all L frames of a window, as one set.
+"""
+SeqVLAD baselines over the local features of all L frames of a window, as one set.
 
 ``seqvlad-calib`` is AnyLoc-style hard-assignment VLAD: K = 64 centres from k-means on the
 map's own local features (:meth:`SeqVladCalib.fit`), every position of every frame of the
@@ -71,7 +72,8 @@ def hard_assign(x: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
 
 
 def vlad_aggregate(x: torch.Tensor, weights: torch.Tensor, centres: torch.Tensor) -> torch.Tensor:
-    """Weighted residual sums per centre, intra-normalised, flattened and L2-normalised.
+    """
+    Weighted residual sums per centre, intra-normalised, flattened and L2-normalised.
 
     ``x`` (W, S, C) features, ``weights`` (W, S, K) assignments (one-hot or soft), ``centres``
     (K, C). Returns (W, K * C); a centre that no feature is assigned to gives a zero block.

@@ -1,4 +1,5 @@
-"""``vdna-pr-bench``: run a YAML of methods x datasets and write the benchmark table.
+"""
+``vdna-pr-bench``: run a YAML of methods x datasets and write the benchmark table.
 
 Example (the shared data, from the repository root)::
 
@@ -34,7 +35,8 @@ def _checkpoints(values: list[str]) -> dict[str, str]:
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line options."""
-    parser = argparse.ArgumentParser(prog='vdna-pr-bench', description=__doc__.split('\n')[0])
+    summary = __doc__.strip().split('\n')[0]
+    parser = argparse.ArgumentParser(prog='vdna-pr-bench', description=summary)
     parser.add_argument('config', help='benchmark YAML (e.g. config/bench_shared.yaml)')
     parser.add_argument('--out', help='output folder (default: out_dir of the YAML)')
     parser.add_argument('--cache', help='feature cache folder (default: cache_dir of the YAML)')
