@@ -1,4 +1,5 @@
-"""Benchmark the neuron encoder E against one DINOv2 ViT-B/14 forward, side by side in one run.
+"""
+Benchmark the neuron encoder E against one DINOv2 ViT-B/14 forward, side by side in one run.
 
 Target (issue 3): encoding every neuron of one window (9216 ViT-B neurons: 12 blocks x 768)
 costs <= 10 % of one ViT-B/14 forward at 224 px on this CPU. Also times the 9344 neurons of the
@@ -55,7 +56,7 @@ def _encoders(bins_list, checkpoint):
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print (and optionally write) a markdown table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
     parser.add_argument('--bins', type=int, nargs='+', default=[100, 500])
     parser.add_argument('--repeats', type=int, default=7)
     parser.add_argument('--threads', type=int, default=0)

@@ -215,7 +215,8 @@ def test_resume_refuses_another_calibration(tiny_features, tmp_path):
 
 
 def test_short_real_training_learns(nordland_small, tmp_path, mobilenet_path):
-    """Train on real MobileNetV2 Conv_1 histograms: the loss falls and recall rises.
+    """
+    Train on real MobileNetV2 Conv_1 histograms: the loss falls and recall rises.
 
     A functional check of the whole loop (mining, gradients, validation, best checkpoint), so
     recall is measured on the training frames: 16-window held-out sets are too noisy to show a

@@ -1,4 +1,5 @@
-"""``vdna-pr-train``: train the neuron encoder E (with head W) from a YAML config.
+"""
+``vdna-pr-train``: train the neuron encoder E (with head W) from a YAML config.
 
 Runs the backbone once per traverse (cached per calibration), then trains E from the cached
 per-frame histograms with triplet loss and hard-negative mining, validating every epoch.
@@ -32,7 +33,7 @@ LOG = logging.getLogger('vdna-pr-train')
 
 def parser() -> argparse.ArgumentParser:
     """Command-line options (each overrides the config file)."""
-    p = argparse.ArgumentParser(prog='vdna-pr-train', description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog='vdna-pr-train', description=__doc__.strip().splitlines()[0])
     p.add_argument('--config', required=True, help='YAML config (e.g. config/train_nordland.yaml)')
     p.add_argument('--traverses', nargs='+', help='traverses of one route (folders or bags)')
     p.add_argument('--split-after', help='last training frame name; later frames validate')

@@ -1,4 +1,5 @@
-"""Self-contained encoder checkpoints: E (and W) plus everything needed to use them.
+"""
+Self-contained encoder checkpoints: E (and W) plus everything needed to use them.
 
 A checkpoint records the backbone id, its layer list and neurons per layer, the whole
 calibration (id and per-neuron ranges, so histograms can be rebuilt without another file), the

@@ -1,4 +1,5 @@
-"""The trained-encoder methods ``vdna-pr`` (E's codes) and ``vdna-pr-w`` (W's output).
+"""
+The trained-encoder methods ``vdna-pr`` (E's codes) and ``vdna-pr-w`` (W's output).
 
 ``vdna-pr`` encodes each selected neuron's window histogram with E and concatenates the unit
 codes (VDNA-PR_all, _12, _9:12, ... by ``descriptor.selection``), compared with L2; W is dropped

@@ -1,4 +1,5 @@
-"""The shared neuron encoder E (six 1-D convolutions + three linear layers) and the head W.
+"""
+The shared neuron encoder E (six 1-D convolutions + three linear layers) and the head W.
 
 E maps one neuron's normalised b-bin histogram to an h-dimensional code (paper III-B, h = 4)
 and L2-normalises it; the same weights serve every neuron, so a window's descriptor is E applied
@@ -132,7 +133,8 @@ class NeuronEncoder(nn.Module):
             nn.init.zeros_(module.bias)
 
     def unrolled(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Return the six conv layers as dense (in, out) matrices + biases on flat inputs.
+        """
+        Return the six conv layers as dense (in, out) matrices + biases on flat inputs.
 
         Small 1-D convolutions run several times slower than one matrix product on a CPU; at
         these lengths (<= 20 positions) each unrolled matrix is small, so E is nine GEMMs.
@@ -210,7 +212,8 @@ class NeuronEncoder(nn.Module):
 
 
 class TrainingHead(nn.Module):
-    """W: concatenated codes (windows, N, h) -> (windows, d), L2-normalised.
+    """
+    W: concatenated codes (windows, N, h) -> (windows, d), L2-normalised.
 
     W has no bias: with one, a large bias maps every window to the same direction, a collapse
     the triplet loss with hard negatives otherwise finds within a few hundred steps.

@@ -1,4 +1,5 @@
-"""Per-frame feature caches for training: one backbone pass per traverse and calibration.
+"""
+Per-frame feature caches for training: one backbone pass per traverse and calibration.
 
 A cache folder is keyed by the source's name, a hash of its absolute path and the calibration
 id, so a cache binned under another calibration is never picked up by mistake (and a folder

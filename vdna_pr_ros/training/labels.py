@@ -1,4 +1,5 @@
-"""Positives and negatives between windows of different traverses.
+"""
+Positives and negatives between windows of different traverses.
 
 A window's positives are the windows of *other* traverses within ``pos`` (frames or metres) of
 its place; its negatives are the windows of other traverses farther than ``neg``; windows in

@@ -1,4 +1,5 @@
-"""Hard-negative mining with the paper's cache schedule (all sizes configurable).
+"""
+Hard-negative mining with the paper's cache schedule (all sizes configurable).
 
 Each refresh samples ``cache_queries`` query windows and ``cache_negatives`` candidate windows,
 describes them with the current model and forms one triplet per query: its nearest positive and

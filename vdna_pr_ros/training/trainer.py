@@ -1,4 +1,5 @@
-"""Triplet training of E (through W) from cached per-frame histograms.
+"""
+Triplet training of E (through W) from cached per-frame histograms.
 
 Each step reads a batch of triplets' window histograms from the caches, restricted to a random
 subset of ``neurons_per_step`` neurons: E is shared by all neurons, so its gradient from a random
@@ -189,7 +190,8 @@ class Trainer:
         return per_triplet.detach().numpy().astype(np.float64)
 
     def pretrain(self, steps: int) -> float:
-        """Regress E's code distances onto the exact EMD between the same neuron's histograms.
+        """
+        Regress E's code distances onto the exact EMD between the same neuron's histograms.
 
         Each step pairs window histograms of one neuron, half with a positive (the same place
         in another traverse: small distances), half with a random window. Both distances are

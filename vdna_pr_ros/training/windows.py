@@ -1,4 +1,5 @@
-"""Windows of L consecutive frames over several traverses, and their summed histograms.
+"""
+Windows of L consecutive frames over several traverses, and their summed histograms.
 
 Every window gets a global id; it knows its traverse, its first frame and its place (for
 frame-index ground truth the index of its last frame, for metric ground truth that frame's
