@@ -17,8 +17,6 @@ import re
 import time
 from typing import Iterator
 
-import numpy as np
-
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.benchmark_spec import BenchSpec, DatasetSpec, MethodSpec
 from vdna_pr_ros.config import DescriptorConfig
@@ -26,6 +24,7 @@ from vdna_pr_ros.errors import DatasetError, VdnaPrError
 from vdna_pr_ros.features import extract_features, FrameEncoder, TraverseFeatures
 from vdna_pr_ros.io.sources import open_source
 from vdna_pr_ros.methods import build_method
+from vdna_pr_ros.pipeline import batched_images
 from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 
 LOG = logging.getLogger(__name__)
@@ -57,17 +56,6 @@ def _frames(path: str, start: int, stop: int) -> Iterator:
             yield frame
 
 
-def _batches(frames: Iterator, size: int) -> Iterator[list[np.ndarray]]:
-    batch = []
-    for frame in frames:
-        batch.append(frame.rgb)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
-
-
 def _source_key(path: str, start: int, stop: int) -> str:
     text = f'{Path(path).resolve()}|{start}|{stop}'
     return f'{slug(Path(path).name)}-{hashlib.sha256(text.encode()).hexdigest()[:8]}'
@@ -92,8 +80,8 @@ def dataset_calibration(ds: DatasetSpec, backbone: Backbone, bins: int, range_sc
         calib.check_backbone(backbone)
         return calib, str(path)
     LOG.info('%s: calibrating on the map traverse %s', ds.name, ds.map)
-    calib = calibrate(backbone, _batches(_frames(ds.map, ds.start, ds.stop), batch_size), bins,
-                      range_scale, f'{ds.map} frames {ds.start}:{ds.stop or "end"}')
+    images = batched_images(_frames(ds.map, ds.start, ds.stop), batch_size)
+    calib = calibrate(backbone, images, bins, range_scale, f'{ds.map} frames {ds.start}:{ds.stop or "end"}')
     calib.save(path)
     return calib, str(path)
 
