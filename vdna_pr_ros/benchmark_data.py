@@ -81,7 +81,8 @@ def dataset_calibration(ds: DatasetSpec, backbone: Backbone, bins: int, range_sc
         return calib, str(path)
     LOG.info('%s: calibrating on the map traverse %s', ds.name, ds.map)
     images = batched_images(_frames(ds.map, ds.start, ds.stop), batch_size)
-    calib = calibrate(backbone, images, bins, range_scale, f'{ds.map} frames {ds.start}:{ds.stop or "end"}')
+    what = f'{ds.map} frames {ds.start}:{ds.stop or "end"}'
+    calib = calibrate(backbone, images, bins, range_scale, what)
     calib.save(path)
     return calib, str(path)
 
