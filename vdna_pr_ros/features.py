@@ -115,7 +115,8 @@ class TraverseFeatures:
                    names, meta, arrays.get('local'), poses)
 
 
-def _batches(frames: Iterable, size: int) -> Iterable[list]:
+def batched(frames: Iterable, size: int) -> Iterable[list]:
+    """Group items into lists of ``size`` (the last one may be shorter)."""
     batch = []
     for frame in frames:
         batch.append(frame)
@@ -158,7 +159,7 @@ def extract_features(encoder: FrameEncoder, frames: Iterable, batch_size: int = 
     thumbs, stamps, names = [], [], []
     bar = tqdm(total=total, desc=f'features {Path(source).name or source}', unit='frame',
                disable=not progress, leave=False)
-    for batch in _batches(frames, batch_size):
+    for batch in batched(frames, batch_size):
         out = encoder.encode([f.rgb for f in batch])
         for key, value in out.items():
             parts[key].append(value.numpy())

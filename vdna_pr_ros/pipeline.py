@@ -21,7 +21,7 @@ from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ArtefactFormatError
-from vdna_pr_ros.features import extract_features, FrameEncoder, TraverseFeatures
+from vdna_pr_ros.features import batched, extract_features, FrameEncoder, TraverseFeatures
 from vdna_pr_ros.io.sources import FrameSource, open_source
 from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 
@@ -59,14 +59,8 @@ class SourceSpec:
 
 def batched_images(frames: Iterable, size: int) -> Iterator[list[np.ndarray]]:
     """Group frames' RGB images into lists of ``size``."""
-    batch = []
-    for frame in frames:
-        batch.append(frame.rgb)
-        if len(batch) == size:
-            yield batch
-            batch = []
-    if batch:
-        yield batch
+    for batch in batched(frames, size):
+        yield [frame.rgb for frame in batch]
 
 
 def load_backbone(cfg: Config) -> Backbone:

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
-                                    run, source_from_args)
+                                    run_main, source_from_args)
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.pipeline import calibration_for, load_backbone
 
@@ -38,8 +38,7 @@ def command(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    args = parser().parse_args(argv)
-    return run(lambda: command(args))
+    return run_main(parser, command, argv)
 
 
 if __name__ == '__main__':

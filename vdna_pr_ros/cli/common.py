@@ -83,6 +83,13 @@ def source_from_args(args: argparse.Namespace, prefix: str) -> SourceSpec | None
                       get('every_seconds'), get('every_metres'), get('poses'), get('pose_topic'))
 
 
+def run_main(build_parser: Callable[[], argparse.ArgumentParser],
+             command: Callable[[argparse.Namespace], int], argv: list[str] | None) -> int:
+    """Parse ``argv`` with ``build_parser()`` and :func:`run` ``command(args)``."""
+    args = build_parser().parse_args(argv)
+    return run(lambda: command(args))
+
+
 def run(command: Callable[[], int], verbose: bool = False) -> int:
     """Call ``command``; print ``ERROR: ...`` and return 1 for the package's own errors."""
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,

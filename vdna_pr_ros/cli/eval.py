@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
-                                    run, source_from_args)
+                                    run_main, source_from_args)
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.evaluate import evaluate_method, GroundTruthSpec, write_plots
 from vdna_pr_ros.evaluation import (evaluate_ranking, format_table, make_results,
@@ -124,8 +124,7 @@ def _report(args, results: dict, plot_inputs) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    args = parser().parse_args(argv)
-    return run(lambda: command(args))
+    return run_main(parser, command, argv)
 
 
 if __name__ == '__main__':

@@ -8,7 +8,7 @@ import sys
 import torch
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
-                                    run, source_from_args)
+                                    run_main, source_from_args)
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.features import FrameEncoder
 from vdna_pr_ros.methods import iter_windows, window_frame_ids
@@ -59,8 +59,7 @@ def command(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
-    args = parser().parse_args(argv)
-    return run(lambda: command(args))
+    return run_main(parser, command, argv)
 
 
 if __name__ == '__main__':

@@ -9,6 +9,7 @@ handed over explicitly is checked with :meth:`TraverseFeatures.check_calibration
 from __future__ import annotations
 
 import hashlib
+import itertools
 import logging
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -19,6 +20,7 @@ from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.errors import ArtefactFormatError, DatasetError
 from vdna_pr_ros.features import extract_features, FrameEncoder, TraverseFeatures
 from vdna_pr_ros.io.sources import open_source
+from vdna_pr_ros.pipeline import batched_images
 from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 
 LOG = logging.getLogger(__name__)
@@ -27,16 +29,8 @@ LOG = logging.getLogger(__name__)
 def _image_batches(paths: Sequence[str | Path], every_n: int, limit: int | None,
                    batch_size: int) -> Iterator[list[np.ndarray]]:
     for path in paths:
-        batch = []
-        for n, frame in enumerate(open_source(path, every_n=every_n)):
-            if limit is not None and n >= limit:
-                break
-            batch.append(frame.rgb)
-            if len(batch) == batch_size:
-                yield batch
-                batch = []
-        if batch:
-            yield batch
+        frames = itertools.islice(open_source(path, every_n=every_n), limit)
+        yield from batched_images(frames, batch_size)
 
 
 def calibrate_on(backbone: Backbone, paths: Sequence[str | Path], bins: int,
