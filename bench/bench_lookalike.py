@@ -38,8 +38,8 @@ def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
     counts: dict[str, int] = {}
     best = most = 0
     for q, rgb in enumerate(queries):
-        results = verifier.verify(verifier.extractor.extract(rgb), list(maps), maps.get,
-                                  budget_ms=0)
+        results = verifier.verify_newest(verifier.extractor.extract(rgb), list(maps), maps.get,
+                                         budget_ms=0)
         if places is not None:
             away = sum(r.verified and abs(j - places[q]) > far
                        for j, r in zip(maps, results))

@@ -1,4 +1,4 @@
-"""The ~/candidates JSON, version 2: verification fields, re-ranked order, rejections."""
+"""The ~/candidates JSON, version 3: verification fields, re-ranked order, rejections."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def test_verified_candidate_with_pose_round_trips():
     pose = PairResult(VERIFIED, 50, 40, (0.0, 0.1, 0.0, 0.995), (1.0, 0.0, 0.0), 'essential')
     doc = document([pose, PairResult(REJECTED, 12)], reranked=False)
     parsed = cand.parse(cand.dumps(doc))
-    assert parsed['schema_version'] == 2 and parsed['verification']['verified']
+    assert parsed['schema_version'] == 3 and parsed['verification']['verified']
     first = parsed['candidates'][0]['verification']
     assert first['inliers'] == 40 and first['inlier_ratio'] == 0.8
     assert first['relative_pose']['scale'] == 'unknown'
@@ -65,5 +65,5 @@ def test_bad_verification_fields_are_named():
         cand.validate(doc)
     old = json.loads(cand.dumps(document([None, None], False)))
     old['schema_version'] = 1
-    with pytest.raises(ValueError, match='understands version 2'):
+    with pytest.raises(ValueError, match='understands version 3'):
         cand.validate(old)

@@ -63,7 +63,7 @@ def test_round_trip_of_local_features(tmp_path: Path):
     # a verification against the loaded map finds entry 3 for frame 4 (its newest frame)
     verifier = Verifier(VerifyConfig())
     query = extractor.extract(frames(5)[4].rgb)
-    results = verifier.verify(query, [3, 0], store.get, budget_ms=0)
+    results = verifier.verify_newest(query, [3, 0], store.get, budget_ms=0)
     assert [r.status for r in results][0] == VERIFIED and not results[1].verified
 
 
@@ -80,8 +80,8 @@ def test_online_entries_pack_on_save_and_keep_alignment(tmp_path: Path):
     assert loaded.local_features.get(3) is None
     np.testing.assert_array_equal(loaded.local_features.get(4).descriptors,
                                   db.local_features.get(4).descriptors)
-    results = Verifier(VerifyConfig()).verify(db.local_features.get(4), [3], db.local_features.get,
-                                              budget_ms=0)
+    results = Verifier(VerifyConfig()).verify_newest(
+        db.local_features.get(4), [3], db.local_features.get, budget_ms=0)
     assert results[0].status == NOT_AVAILABLE
 
 

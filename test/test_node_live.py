@@ -133,3 +133,11 @@ def check_verified(docs: list[dict], frame_of: dict, map_frames) -> None:
                for c in d['candidates'][:5])
     assert len(timed) >= 0.5 * len(docs)
     assert some >= 0.3 * len(timed) and near >= 0.95 * len(offsets)
+    # a verified pair names its frames: the query's frame_offset back, and the map entry
+    # holding the map frame as far back (one entry per frame in this map: entry - offset)
+    for d in docs:
+        for c in d['candidates']:
+            check = c['verification']
+            if check['verified']:
+                assert check['frame_offset'] < d['window']['length']
+                assert check['map_entry'] == c['entry'] - check['frame_offset'], check

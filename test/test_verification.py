@@ -86,7 +86,7 @@ def test_known_rotation_is_recovered_within_two_degrees(kind):
     other = plane_view(scene, rot, trans, depth=2.0, far=6.0)
     query = verifier.extractor.extract(scene)
     cand = verifier.extractor.extract(other)
-    (result,) = verifier.verify(query, [0], lambda i: cand, budget_ms=0)
+    (result,) = verifier.verify_newest(query, [0], lambda i: cand, budget_ms=0)
     assert result.status == VERIFIED, result
     assert result.model == 'essential'
     pose = result.to_dict()['relative_pose']
@@ -102,8 +102,8 @@ def test_known_homography_is_verified_without_intrinsics_and_across_resolutions(
     other = plane_view(scene, rotation(-6.0), np.array([-0.3, 0.0, 0.0]))
     small = cv2.resize(other, (320, 240), interpolation=cv2.INTER_AREA)
     query = verifier.extractor.extract(scene)
-    (result,) = verifier.verify(query, [0], lambda i: verifier.extractor.extract(small),
-                                budget_ms=0)
+    (result,) = verifier.verify_newest(query, [0], lambda i: verifier.extractor.extract(small),
+                                       budget_ms=0)
     assert result.status == VERIFIED and result.model == 'fundamental'
     assert result.inliers >= 20 and result.inlier_ratio > 0.5
     assert result.rotation is None  # no intrinsics: no pose
@@ -113,7 +113,7 @@ def test_unrelated_images_are_not_verified():
     verifier = Verifier(VerifyConfig())
     query = verifier.extractor.extract(texture(3))
     others = [verifier.extractor.extract(texture(seed)) for seed in (4, 5, 6)]
-    results = verifier.verify(query, [0, 1, 2], lambda i: others[i], budget_ms=0)
+    results = verifier.verify_newest(query, [0, 1, 2], lambda i: others[i], budget_ms=0)
     assert [r.verified for r in results] == [False] * 3
     assert max(r.inliers for r in results) < VerifyConfig().min_inliers
 
@@ -123,18 +123,18 @@ def test_small_images_are_not_verifiable_and_missing_features_not_available():
     tiny = verifier.extractor.extract(texture(7, (32, 64)))
     assert len(tiny) == 0 and tiny.size == (64, 32)
     good = verifier.extractor.extract(texture(7))
-    results = verifier.verify(tiny, [0, 1], lambda i: good if i == 0 else None, budget_ms=0)
+    results = verifier.verify_newest(tiny, [0, 1], lambda i: good if i == 0 else None, budget_ms=0)
     assert [r.status for r in results] == [NOT_VERIFIABLE, NOT_AVAILABLE]
-    (result,) = verifier.verify(good, [0], lambda i: tiny, budget_ms=0)
+    (result,) = verifier.verify_newest(good, [0], lambda i: tiny, budget_ms=0)
     assert result.status == NOT_VERIFIABLE
 
 
 def test_top_k_and_budget_limit_the_work():
     verifier = Verifier(VerifyConfig(top_k=2))
     feats = verifier.extractor.extract(texture(8))
-    results = verifier.verify(feats, [0, 1, 2], lambda i: feats, budget_ms=0)
+    results = verifier.verify_newest(feats, [0, 1, 2], lambda i: feats, budget_ms=0)
     assert [r.status for r in results] == [VERIFIED, VERIFIED, OFF]
-    results = verifier.verify(feats, [0, 1], lambda i: feats, budget_ms=1e-6)
+    results = verifier.verify_newest(feats, [0, 1], lambda i: feats, budget_ms=1e-6)
     assert results[1].status == SKIPPED
 
 
@@ -145,25 +145,29 @@ def test_rerank_puts_verified_first_in_descriptor_order():
     near = verifier.extractor.extract(plane_view(scene, rotation(2.0), np.zeros(3) + 0.05))
     far = verifier.extractor.extract(plane_view(scene, rotation(12.0), np.array([0.6, 0, 0])))
     feats = [verifier.extractor.extract(texture(10)), far, near]
-    results = verifier.verify(query, [0, 1, 2], lambda i: feats[i], budget_ms=0)
+    results = verifier.verify_newest(query, [0, 1, 2], lambda i: feats[i], budget_ms=0)
     assert [r.verified for r in results] == [False, True, True]
     assert results[2].inliers > results[1].inliers
     assert rerank([0.1, 0.2, 0.3], results) == [1, 2, 0]
 
 
-def test_hamming_matching_agrees_with_brute_force():
+@pytest.mark.parametrize('n_bytes', [32, 16, 61])
+def test_hamming_matching_agrees_with_brute_force(n_bytes):
+    # 32 bytes (ORB) take the kernel's unrolled path, others the generic one (61: padded);
+    # exact duplicates make ties, whose second best is the best again (the ratio test fails)
     rng = np.random.default_rng(0)
-    a = rng.integers(0, 256, (60, 32), dtype=np.uint8)
-    b = np.concatenate([a[:30] ^ (rng.random((30, 32)) < 0.02).astype(np.uint8),
-                        rng.integers(0, 256, (50, 32), dtype=np.uint8)])
+    a = rng.integers(0, 256, (60, n_bytes), dtype=np.uint8)
+    b = np.concatenate([a[:30] ^ (rng.random((30, n_bytes)) < 0.02).astype(np.uint8),
+                        rng.integers(0, 256, (50, n_bytes), dtype=np.uint8), a[40:45]])
     dist = np.unpackbits(a[:, None, :] ^ b[None, :, :], axis=-1).sum(-1)
-    qi, ci = match(a, b, 'hamming', ratio=0.8, mutual=True)
-    two = np.sort(dist, axis=1)[:, :2]
-    expected = np.flatnonzero((two[:, 0] < 0.8 * two[:, 1])
-                              & (dist.argmin(0)[dist.argmin(1)] == np.arange(60)))
-    assert np.array_equal(qi, expected)
-    assert np.array_equal(ci, dist.argmin(1)[expected])
-    assert set(range(30)) <= set(qi.tolist())
+    for ratio in (0.8, 1.01):
+        qi, ci = match(a, b, 'hamming', ratio=ratio, mutual=True)
+        two = np.sort(dist, axis=1)[:, :2]
+        expected = np.flatnonzero((two[:, 0] < ratio * two[:, 1])
+                                  & (dist.argmin(0)[dist.argmin(1)] == np.arange(60)))
+        assert np.array_equal(qi, expected)
+        assert np.array_equal(ci, dist.argmin(1)[expected])
+    assert set(range(30)) <= set(match(a, b, 'hamming', 0.8, True)[0].tolist())
 
 
 def test_unknown_feature_kind_is_a_clear_error():

@@ -327,6 +327,11 @@ class VerifyConfig:
     min_inliers: int = 20
     #: Candidates verified per query, best descriptor distance first.
     top_k: int = 5
+    #: Aligned frame pairs tried per candidate, newest first: the query frame k before its
+    #: newest against the map frame k before the entry's newest (the window hypothesis says
+    #: they show one place); verified when one pair is. 0 = the whole window (L), 1 = the
+    #: newest frames only.
+    window_pairs: int = 0
     #: Milliseconds of verification per query; candidates left when it is spent are skipped.
     budget_ms: float = 100.0
     #: Order candidates verified first (each group by descriptor distance). Off by default:

@@ -78,6 +78,9 @@ def add_verify_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--min-inliers', type=int,
                        help='RANSAC inliers for a verified candidate (20)')
     group.add_argument('--verify-top-k', type=int, help='candidates verified per query (5)')
+    group.add_argument('--window-pairs', type=int,
+                       help='aligned frame pairs tried per candidate, newest first (0 = the '
+                       'whole window, 1 = newest frames only; default 0)')
     group.add_argument('--intrinsics', help='fx,fy,cx,cy of the source images in pixels: '
                        'relative poses from the essential matrix')
 
@@ -85,7 +88,8 @@ def add_verify_options(parser: argparse.ArgumentParser) -> None:
 def verify_from_args(args: argparse.Namespace, cfg: Config) -> None:
     """Apply the verification options given on the command line to ``cfg.verify``."""
     overrides = {'features': args.local_features, 'max_features': args.max_features,
-                 'min_inliers': args.min_inliers, 'top_k': args.verify_top_k}
+                 'min_inliers': args.min_inliers, 'top_k': args.verify_top_k,
+                 'window_pairs': args.window_pairs}
     for name, value in overrides.items():
         if value is not None:
             setattr(cfg.verify, name, value)

@@ -14,7 +14,7 @@ from vdna_pr_ros.cli.matching_options import add_matching_options, apply_matchin
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.evaluation import (evaluate_ranking, format_table, make_results, RECALL_VALUES,
                                     window_ground_truth, write_results_json)
-from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, window_ids,
+from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, window_frames,
                                              write_plots)
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
@@ -31,7 +31,7 @@ from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
                                            method_meta, require_window, scratch_dir,
                                            traverse_windows)
-from vdna_pr_ros.verification import FeatureExtractor, Verifier
+from vdna_pr_ros.verification import FeatureExtractor, MapFrames, QueryFrames, Verifier
 from vdna_pr_ros.verification.offline import frames_features
 
 
@@ -122,9 +122,9 @@ def command(args: argparse.Namespace) -> int:
                         'calibration': None if calib is None else calib.source},
             matching=cfg.matching)
         if args.verify:
-            map_frames = window_ids(sides[0], map_len)
-            _verify(cfg, results, gt, query_spec, window_ids(sides[1], query_len),
-                    _features_by_window(map_spec.open_frames(), cfg, map_frames, results))
+            pairs = _source_pairs(map_spec.open_frames(), cfg, window_frames(sides[0], map_len),
+                                  results)
+            _verify(cfg, results, gt, query_spec, window_frames(sides[1], query_len), pairs)
         return _report(args, results, (gt, *sides), gt)
 
 
@@ -193,28 +193,46 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
             raise ConfigError(f'--verify: the map {args.map} holds no local features; rebuild '
                               'it with vdna-pr-map (local features are on by default)')
         cfg.verify.features = db.local_features.info['kind']
-        _verify(cfg, results, gt, query_spec, query.window_ids, db.local_features.get)
+        _verify(cfg, results, gt, query_spec, query.window_frames, MapFrames(db).pairs)
     return _report(args, results, None, gt)
 
 
-def _features_by_window(frames, cfg, newest: np.ndarray, results: dict):
-    """Local features of the newest frame of every map window among the verified ranks."""
+def _pairs_wanted(cfg, windows: np.ndarray) -> int:
+    return min(cfg.verify.window_pairs or windows.shape[1], windows.shape[1])
+
+
+def _source_pairs(frames, cfg, map_windows: np.ndarray, results: dict):
+    """``pairs_of(window, n)`` over a map source: features of the ranked windows' frames."""
     top = np.asarray(results['per_query']['top_k_indices'])[:, :cfg.verify.top_k]
-    wanted = np.unique(top[top >= 0])
-    feats = frames_features(frames, FeatureExtractor.from_config(cfg.verify), newest[wanted])
-    return lambda j: feats.get(int(newest[j]))
+    n_pairs = _pairs_wanted(cfg, map_windows)
+    ranked = np.unique(top[top >= 0])
+    wanted = map_windows[ranked][:, -n_pairs:]
+    feats = frames_features(frames, FeatureExtractor.from_config(cfg.verify),
+                            wanted[wanted >= 0])
+    # the window whose newest frame a frame is (one window per frame: the map's entries)
+    holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
+
+    def pairs_of(window: int, n: int) -> list:
+        newest_first = map_windows[window][::-1][:n]
+        return [(holder.get(int(f)), feats.get(int(f))) for f in newest_first]
+    return pairs_of
 
 
-def _verify(cfg, results: dict, gt, query_spec, query_newest: np.ndarray,
-            map_features) -> None:
+def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs_of) -> None:
     """Add ``results['extra']['verification']`` (see evaluation.verified)."""
     if cfg.verify.features == 'none':
         raise ConfigError('--verify needs local features: --local-features orb or sift')
     verifier = Verifier(cfg.verify)
-    query = frames_features(query_spec.open_frames(), verifier.extractor, query_newest)
+    n_pairs = _pairs_wanted(cfg, query_windows)
+    wanted = query_windows[:, -n_pairs:]
+    feats = frames_features(query_spec.open_frames(), verifier.extractor, wanted[wanted >= 0])
+
+    def query_of(q: int) -> QueryFrames:
+        newest_first = query_windows[q][::-1][:n_pairs]
+        return QueryFrames.from_features([(int(f), feats[int(f)]) for f in newest_first
+                                          if int(f) in feats])
     results['extra']['verification'] = evaluate_verification(
-        verifier, results, gt, lambda q: query[int(query_newest[q])], map_features,
-        cfg.node.accept_distance)
+        verifier, results, gt, query_of, pairs_of, cfg.node.accept_distance)
 
 
 def _report(args, results: dict, plot_inputs, gt) -> int:

@@ -1,14 +1,15 @@
 """
-Scores with and without geometric verification, from one ranking.
+Scores with and without geometric verification, from one ranking, by the node's rule.
 
-Without verification each query keeps its nearest entry, scored by descriptor distance
-(the PR convention of :mod:`.recall`); the operating point retrieves queries whose distance
-is at most ``accept_distance``. With verification each query keeps its best-ranked verified
-candidate among the first ``top_k`` (none: the query retrieves nothing), as the node's
-re-ranking does, and the curve sweeps the same distance threshold over those: verification is
-a gate in front of the distance. The operating point retrieves every verified query.
-Recall at 100 % precision is the highest recall of either curve at which no retrieved query
-is wrong; recall's denominator is always the queries with a positive.
+The node's decision is on its best candidate (rank 1 after sequence matching): a loop closure
+is trusted when that candidate is accepted and, with verification on, verified (the
+candidates document's ``accepted`` and ``verification.verified``). Without verification a
+query is retrieved when accepted; with verification when accepted and its rank 1 verified.
+Recall at 100 % precision sweeps the acceptance score (results' ``precision`` block; without
+one, the best distance, and acceptance is ``distance <= accept_distance`` when that is set):
+with verification, unverified queries get an infinite score and count as wrong, so they are
+never retrieved below the loosest threshold and never at 100 % precision. Recall's
+denominator is always the queries with a positive.
 """
 
 from __future__ import annotations
@@ -19,30 +20,34 @@ import numpy as np
 from tqdm import tqdm
 
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
-from vdna_pr_ros.evaluation.recall import precision_recall
-from vdna_pr_ros.verification import Intrinsics, LocalFeatures, status_counts, Verifier
+from vdna_pr_ros.evaluation.precision import recall_at_precision
+from vdna_pr_ros.verification import (
+    Intrinsics, MapPairs, QueryFrames, status_counts, Verifier)
 
 
 def verify_ranking(verifier: Verifier, ranked: np.ndarray,
-                   query_features: Callable[[int], LocalFeatures],
-                   map_features: Callable[[int], LocalFeatures | None],
+                   query_of: Callable[[int], QueryFrames],
+                   pairs_of: Callable[[int, int], MapPairs],
                    k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
                    progress: bool = True) -> dict:
     """Verify every query's first ``top_k`` candidates (no time budget: repeatable)."""
     top = min(verifier.cfg.top_k, ranked.shape[1])
     inliers = np.zeros((len(ranked), top), np.int64)
     verified = np.zeros((len(ranked), top), bool)
+    offsets = np.full((len(ranked), top), -1, np.int64)
     times = np.zeros(len(ranked))
     counts: dict[str, int] = {}
     for q in tqdm(range(len(ranked)), desc='verifying', disable=not progress, leave=False):
-        results = verifier.verify(query_features(q), ranked[q, :top], map_features,
-                                  k_query, k_map, budget_ms=0)
+        results = verifier.verify(query_of(q), ranked[q, :top], pairs_of, k_query, k_map,
+                                  budget_ms=0)
         inliers[q] = [r.inliers for r in results]
         verified[q] = [r.verified for r in results]
+        offsets[q] = [r.frame_offset if r.verified else -1 for r in results]
         times[q] = sum(r.time_ms for r in results)
         for status, n in status_counts(results).items():
             counts[status] = counts.get(status, 0) + n
-    return {'inliers': inliers, 'verified': verified, 'time_ms': times, 'statuses': counts}
+    return {'inliers': inliers, 'verified': verified, 'frame_offset': offsets,
+            'time_ms': times, 'statuses': counts}
 
 
 def _operating(retrieved: np.ndarray, ok: np.ndarray, n_pos: int) -> dict:
@@ -52,42 +57,53 @@ def _operating(retrieved: np.ndarray, ok: np.ndarray, n_pos: int) -> dict:
             'true_positives': tp}
 
 
+def _acceptance(distances: np.ndarray, precision: dict | None,
+                accept_distance: float) -> tuple[np.ndarray, np.ndarray, str]:
+    """Per query: acceptance score (lower = surer), accepted flag, the score's name."""
+    if precision is not None and 'per_query' in precision:
+        per = precision['per_query']
+        return (np.asarray(per['score'], np.float64), np.asarray(per['accepted'], bool),
+                str(precision.get('score', 'score')))
+    best = distances[:, 0]
+    accepted = best <= accept_distance if accept_distance > 0 else np.isfinite(best)
+    return best, accepted, 'distance'
+
+
 def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
-                    verification: dict, accept_distance: float, min_inliers: int) -> dict:
+                    verification: dict, accept_distance: float, min_inliers: int,
+                    precision: dict | None = None) -> dict:
     """Precision/recall at the operating point and recall at 100 % precision, both ways."""
     rows = np.arange(len(ranked))
     has_pos = gt.has_positive
     n_pos = int(np.count_nonzero(has_pos))
     best_ok = gt.contains(rows, ranked[:, 0])
-    plain = precision_recall(distances[:, 0], best_ok, has_pos)
-    ver = verification['verified']
-    pick = ver.argmax(axis=1)  # the first verified candidate in descriptor order
-    any_verified = ver[rows, pick]
-    inl = np.where(ver, verification['inliers'], -1)
-    chosen = ranked[rows, pick]
-    chosen_ok = gt.contains(rows, chosen) & any_verified
-    # Unverified queries retrieve nothing: an infinite score keeps them out of every
-    # threshold but the last (all queries), which is never at 100 % precision unless correct.
-    score = np.where(any_verified, distances[rows, pick], np.inf)
-    curve = precision_recall(score, chosen_ok, has_pos)
+    score, accepted, score_name = _acceptance(distances, precision, accept_distance)
+    first_verified = verification['verified'][:, 0]
+    gated = np.where(first_verified, score, np.inf)
+    offsets = verification['frame_offset'][:, 0]
     times = verification['time_ms']
     return {
+        'rule': 'rank 1 accepted (and verified)', 'score': score_name,
         'without_verification': {
             'operating_point': {'accept_distance': float(accept_distance),
-                                **_operating(distances[:, 0] <= accept_distance, best_ok,
-                                             n_pos)},
-            'recall_at_100_precision': plain.recall_at_full_precision},
+                                **_operating(accepted, best_ok, n_pos)},
+            'recall_at_100_precision': recall_at_precision(score, best_ok, has_pos, 1.0)[0]},
         'with_verification': {
             'operating_point': {'min_inliers': int(min_inliers),
-                                'accept_distance': None,
-                                **_operating(any_verified, chosen_ok, n_pos)},
-            'recall_at_100_precision': curve.recall_at_full_precision},
+                                'accept_distance': float(accept_distance),
+                                **_operating(accepted & first_verified, best_ok, n_pos)},
+            'recall_at_100_precision': recall_at_precision(
+                gated, best_ok & first_verified, has_pos, 1.0)[0]},
         'queries': len(ranked), 'queries_with_positive': n_pos,
-        'verified_queries': int(np.count_nonzero(any_verified)),
+        'verified_queries': int(np.count_nonzero(first_verified)),
+        'verified_in_top_k': int(np.count_nonzero(verification['verified'].any(axis=1))),
+        'verified_by_frame_offset': {str(k): int(np.count_nonzero(offsets == k))
+                                     for k in range(int(offsets.max()) + 1)},
         'statuses': dict(verification['statuses']),
         'verify_ms_per_query': {'mean': float(times.mean()), 'p50': float(np.median(times)),
                                 'p95': float(np.percentile(times, 95))},
-        'chosen_entries': chosen.tolist(), 'chosen_inliers': inl[rows, pick].tolist(),
+        'rank1_inliers': verification['inliers'][:, 0].tolist(),
+        'rank1_frame_offset': offsets.tolist(),
     }
 
 
@@ -102,26 +118,27 @@ def format_verified(scores: dict) -> str:
                      f'operating point P {100 * op["precision"]:5.1f} R {100 * op["recall"]:5.1f}'
                      f' ({op["retrieved"]} retrieved)')
     t = scores['verify_ms_per_query']
-    lines.append(f'verified queries {scores["verified_queries"]}/{scores["queries"]}; '
+    lines.append(f'rank 1 verified for {scores["verified_queries"]}/{scores["queries"]} queries '
+                 f'(by frame pair offset {scores["verified_by_frame_offset"]}); '
                  f'statuses {scores["statuses"]}; verification {t["mean"]:.1f} ms/query mean, '
                  f'p95 {t["p95"]:.1f}')
     return '\n'.join(lines)
 
 
 def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
-                          query_features: Callable[[int], LocalFeatures],
-                          map_features: Callable[[int], LocalFeatures | None],
+                          query_of: Callable[[int], QueryFrames],
+                          pairs_of: Callable[[int, int], MapPairs],
                           accept_distance: float, progress: bool = True) -> dict:
     """Verify the ranking of an evaluation's ``results`` and score it both ways."""
     per_query = results['per_query']
     ranked = np.asarray(per_query['top_k_indices'], np.int64)
     distances = np.asarray(per_query['top_k_distances'], np.float64)
     distances = np.where(np.isfinite(distances), distances, np.inf)
-    verification = verify_ranking(verifier, ranked, query_features, map_features,
+    verification = verify_ranking(verifier, ranked, query_of, pairs_of,
                                   verifier.intrinsics, None, progress)
     scores = verified_scores(ranked, distances, gt, verification, accept_distance,
-                             verifier.cfg.min_inliers)
+                             verifier.cfg.min_inliers, results.get('precision'))
     scores['config'] = {k: getattr(verifier.cfg, k) for k in (
         'features', 'max_features', 'max_side', 'ratio', 'mutual', 'ransac_px', 'min_inliers',
-        'top_k')}
+        'top_k', 'window_pairs')}
     return scores

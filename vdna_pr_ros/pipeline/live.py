@@ -40,7 +40,8 @@ from vdna_pr_ros.pipeline.streaming import StageTimer
 from vdna_pr_ros.pipeline.traverse import calibration_for, load_backbone
 from vdna_pr_ros.vdna.calibration import Calibration
 from vdna_pr_ros.verification import (
-    FeatureExtractor, Intrinsics, LocalFeatures, rerank, Verifier)
+    FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames, rerank,
+    Verifier)
 
 LOG = logging.getLogger(__name__)
 #: Thumbnail size (width, height) kept per online entry for ~/match_image.
@@ -177,6 +178,7 @@ class LivePipeline:
         self.describer = self._describer(int(node.max_frame_gap * 1e9))
         self.store = self._open_store(record, stored) if node.map_store else None
         self.verifier = self._make_verifier()
+        self._map_frames: MapFrames | None = None
         self.adding = node.online
         self._windows = 0
         self._last_added: int | None = None
@@ -370,20 +372,30 @@ class LivePipeline:
                         '("not_available"); rebuild it with vdna-pr-map', self.map.path)
         return Verifier(verify)
 
-    def candidate_features(self, candidates: list[dict]) -> list[LocalFeatures | None]:
-        """Return the stored features of the candidates to verify (call under the map lock)."""
-        store = self.map.db.local_features if self.map.db is not None else None
-        top = candidates[:self.cfg.verify.top_k]
-        # entries of a map store (origin 'store') are not in this map: "not available"
-        return [store.get(c['entry']) if store is not None and c['origin'] != 'store'
-                and c['entry'] < len(store) else None for c in top]
+    def candidate_pairs(self, candidates: list[dict]) -> list[MapPairs]:
+        """
+        Return each candidate's window frames to verify against (call under the map lock).
 
-    def verify(self, result: Result, query: LocalFeatures, features: list,
+        Per candidate (the first ``verify.top_k``): ``(entry holding the frame, its stored
+        features)`` newest first; empty (``not_available``) for entries of a map store, which
+        are not in this map, or when the map stores no features.
+        """
+        db = self.map.db
+        if db is None or db.local_features is None:
+            return [[] for _ in candidates[:self.cfg.verify.top_k]]
+        if self._map_frames is None or self._map_frames.db is not db:
+            self._map_frames = MapFrames(db)
+        pairs = self.cfg.verify.window_pairs or db.seq_len
+        return [self._map_frames.pairs(c['entry'], pairs)
+                if c['origin'] != 'store' and c['entry'] < len(db) else []
+                for c in candidates[:self.cfg.verify.top_k]]
+
+    def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
                intrinsics: Intrinsics | None, budget_ms: float | None = None) -> None:
         """Verify ``result``'s candidates in place (adds ``verification``; may re-rank)."""
         verifier = self.verifier
         outcomes = verifier.verify(query, range(len(result.candidates)),
-                                   lambda i: features[i] if i < len(features) else None,
+                                   lambda i, n: pairs[i][:n] if i < len(pairs) else [],
                                    intrinsics, self._map_intrinsics(), budget_ms)
         for cand, outcome in zip(result.candidates, outcomes):
             cand['verification'] = outcome.to_dict()

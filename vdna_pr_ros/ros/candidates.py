@@ -2,11 +2,11 @@
 The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
 
 There is no standard ROS message for place-recognition candidates, so the node publishes one
-JSON object per processed window. Version 2 (``schema_version: 2``)::
+JSON object per processed window. Version 3 (``schema_version: 3``)::
 
     {
       "schema": "vdna_pr_ros/candidates",
-      "schema_version": 2,
+      "schema_version": 3,
       "header": {"stamp": {"sec": 1600000012, "nanosec": 250000000},
                  "stamp_ns": 1600000012250000000, "frame_id": "camera"},
       "window": {"length": 5, "stamps_ns": [...5 ints, oldest first...]},
@@ -31,7 +31,8 @@ JSON object per processed window. Version 2 (``schema_version: 2``)::
                                                          "w": 0.99},
                                             "translation_direction": {"x": 0.97, "y": 0.02,
                                                                       "z": 0.24},
-                                            "scale": "unknown"}}},
+                                            "scale": "unknown"},
+                          "frame_offset": 0, "map_entry": 49}},
         ...
       ],
       "verification": {"enabled": true, "features": "orb", "min_inliers": 20,
@@ -81,12 +82,19 @@ Field meanings:
   ``essential`` with them). ``relative_pose`` (null unless verified with intrinsics): a point
   ``X_q`` in the query camera frame is ``R X_q + t`` in the map entry's camera frame (OpenCV
   camera axes), ``rotation`` a quaternion, ``translation_direction`` the unit ``t``; its
-  length (``scale``) is unknown from two views.
+  length (``scale``) is unknown from two views. ``frame_offset`` (new in v3): which aligned
+  pair of the two windows this is, the query frame ``window.stamps_ns[-1 - frame_offset]``
+  against the map frame as many frames before the entry's newest (the verifier tries the
+  newest pair first, then older ones, and stops at the first verified; an unverified
+  candidate reports its best pair); ``map_entry`` the map entry whose newest frame that map
+  frame is (``entry`` itself at offset 0; null when that frame is not a map entry's).
+  ``relative_pose`` relates those two frames.
 * ``verification`` (new in v2): the settings, whether candidates were re-ranked (verified
   first, by inliers; otherwise by distance) and whether the first candidate is verified
   (``verified``: what a SLAM back-end should require before adding a loop constraint).
 
 Version 1 ranked by single-window distance and accepted on ``accept_distance`` alone.
+Version 2 verified the newest frames only and had no ``frame_offset`` / ``map_entry``.
 A later, incompatible change increments ``schema_version``; consumers should check it.
 :data:`JSON_SCHEMA` is the same contract as a JSON Schema (draft 2020-12) document, and
 :func:`validate` checks a parsed document against it without third-party packages.
@@ -99,7 +107,7 @@ import math
 from typing import Any, Sequence
 
 SCHEMA_NAME = 'vdna_pr_ros/candidates'
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 ORIGINS = ('map', 'online', 'store')
 STATUSES = ('verified', 'rejected', 'not_available', 'not_verifiable', 'skipped', 'off')
 
@@ -120,13 +128,15 @@ _RELATIVE_POSE = {
 _VERIFICATION = {
     'type': 'object',
     'required': ['status', 'verified', 'matches', 'inliers', 'inlier_ratio', 'model',
-                 'relative_pose'],
+                 'relative_pose', 'frame_offset', 'map_entry'],
     'properties': {'status': {'enum': list(STATUSES)}, 'verified': {'type': 'boolean'},
                    'matches': {'type': 'integer', 'minimum': 0},
                    'inliers': {'type': 'integer', 'minimum': 0},
                    'inlier_ratio': {'type': 'number', 'minimum': 0},
                    'model': {'enum': ['fundamental', 'essential', None]},
-                   'relative_pose': _RELATIVE_POSE}}
+                   'relative_pose': _RELATIVE_POSE,
+                   'frame_offset': {'type': 'integer', 'minimum': 0},
+                   'map_entry': {'type': ['integer', 'null'], 'minimum': 0}}}
 _CANDIDATE = {
     'type': 'object',
     'required': ['rank', 'entry', 'stamp_ns', 'distance', 'sequence_score', 'speed', 'accepted',
@@ -153,7 +163,7 @@ _ACCEPTANCE = {'type': 'object',
                               'agree_m': {'type': 'integer', 'minimum': 1},
                               'accept_distance': _UNIT}}
 
-#: The v2 contract as a JSON Schema document (for consumers that use a validator library).
+#: The v3 contract as a JSON Schema document (for consumers that use a validator library).
 JSON_SCHEMA: dict = {
     '$schema': 'https://json-schema.org/draft/2020-12/schema',
     'title': 'vdna_pr_ros place-recognition candidates',
@@ -214,7 +224,8 @@ def pose_dict(pose: Sequence[float] | None) -> dict | None:
 
 #: ``verification`` of a candidate nobody verified.
 NOT_VERIFIED = {'status': 'off', 'verified': False, 'matches': 0, 'inliers': 0,
-                'inlier_ratio': 0.0, 'model': None, 'relative_pose': None}
+                'inlier_ratio': 0.0, 'model': None, 'relative_pose': None, 'frame_offset': 0,
+                'map_entry': None}
 
 
 def verification_info(enabled: bool = False, features: str = 'none', min_inliers: int = 0,
@@ -230,7 +241,7 @@ def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
                   accepted: bool, candidates: Sequence[dict], latency_ms: dict,
                   verification: dict | None = None) -> dict:
     """
-    Assemble a v2 document.
+    Assemble a v3 document.
 
     ``candidates`` (best first) hold entry, stamp_ns, distance (or None), sequence_score,
     speed, origin, pose and optionally ``verification`` (:meth:`PairResult.to_dict`);

@@ -123,6 +123,7 @@ RULES: dict[str, Rule] = {
     'verify.ransac_iters': Rule(1, 1_000_000),
     'verify.min_inliers': Rule(8, 100_000),
     'verify.top_k': Rule(0, 1000),
+    'verify.window_pairs': Rule(0, 10_000),
     'verify.budget_ms': Rule(0.0, 1e6),
     'verify.rerank': Rule(),
     'verify.fx': Rule(0.0, 1e6),

@@ -59,7 +59,8 @@ from vdna_pr_ros.pipeline.live_map import backup_path, MapOverwriteError, rescue
 from vdna_pr_ros.pipeline.streaming import LatestSlot, StageTimer
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import messages, params
-from vdna_pr_ros.verification import Intrinsics, PairResult, SKIPPED
+from vdna_pr_ros.verification import (
+    FeatureCache, Intrinsics, PairResult, QueryFrames, SKIPPED)
 
 #: Frames whose stage timings feed the latency percentiles in /diagnostics.
 LATENCY_WINDOW = 200
@@ -108,7 +109,9 @@ class VerifyJob:
     map_info: dict
     thumb: np.ndarray | None
     timer: StageTimer
-    features: list
+    #: The window's frames newest first, ``(stamp_ns, RGB)``, and each candidate's map frames.
+    frames: list
+    pairs: list
 
 
 class RateLimitedLog:
@@ -218,6 +221,10 @@ class VprNode(Node):
             self._encoder_thread = threading.Thread(target=self._encode_work,
                                                     name='vpr_backbone', daemon=True)
         self._verify_slot = LatestSlot()
+        # the frames of the current window (RGB kept by reference) and, on the verifier's
+        # thread, their local features: consecutive windows share L - 1 frames
+        self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=self.pipeline.cfg.vdna.seq_len)
+        self._query_features = FeatureCache(2 * self.pipeline.cfg.vdna.seq_len)
         self._intrinsics: Intrinsics | None = None
         self._verifier_thread = None
         if self.pipeline.verifier is not None:
@@ -432,6 +439,7 @@ class VprNode(Node):
         return None
 
     def _process(self, item: Inbound, frame: Any, timer: StageTimer) -> None:
+        self._recent.append((item.stamp_ns, item.rgb))
         with self._lock:
             reset_before = dict(self.pipeline.describer.window.resets)
             result = self.pipeline.process_encoded(frame, item.rgb, item.stamp_ns,
@@ -455,9 +463,12 @@ class VprNode(Node):
         if self.pipeline.verifier is None:
             self._publish(item, result, map_info, thumb, timer)
             return
+        in_window = set(result.window_stamps)
+        frames = [(s, rgb) for s, rgb in reversed(self._recent) if s in in_window]
         with self._lock:
-            features = self.pipeline.candidate_features(result.candidates)
-        old = self._verify_slot.swap(VerifyJob(item, result, map_info, thumb, timer, features))
+            pairs = self.pipeline.candidate_pairs(result.candidates)
+        old = self._verify_slot.swap(VerifyJob(item, result, map_info, thumb, timer, frames,
+                                               pairs))
         if old is not None:
             self._publish_unverified(old)
 
@@ -489,13 +500,13 @@ class VprNode(Node):
         start = time.monotonic()
         job.timer.lap('verify_wait')
         pipeline = self.pipeline
-        query = pipeline.verifier.extractor.extract(job.item.rgb)
-        if job.result.added_entry is not None:
+        query = QueryFrames(pipeline.verifier.extractor, job.frames, self._query_features)
+        if job.result.added_entry is not None and len(query):
             with self._lock:
-                pipeline.attach_features(job.result.added_entry, query)
+                pipeline.attach_features(job.result.added_entry, query.features(0))
         budget = self.cfg.verify.budget_ms
         left = max(1e-3, budget - (time.monotonic() - start) * 1e3) if budget > 0 else 0.0
-        pipeline.verify(job.result, query, job.features, self._intrinsics, left)
+        pipeline.verify(job.result, query, job.pairs, self._intrinsics, left)
         job.timer.lap('verify')
         verified = bool(job.result.candidates) and \
             job.result.candidates[0]['verification']['verified']

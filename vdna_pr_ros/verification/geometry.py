@@ -67,6 +67,11 @@ class PairResult:
     translation: tuple[float, float, float] | None = None
     model: str = ''
     time_ms: float = 0.0
+    #: Which pair of the two windows this is: the query frame ``frame_offset`` frames before
+    #: the query's newest against the map frame as far before the entry's newest.
+    frame_offset: int = 0
+    #: The map entry whose newest frame is that map frame (None: not in the map).
+    map_entry: int | None = None
 
     @property
     def verified(self) -> bool:
@@ -87,7 +92,9 @@ class PairResult:
                     'scale': 'unknown'}
         return {'status': self.status, 'verified': self.verified, 'matches': self.matches,
                 'inliers': self.inliers, 'inlier_ratio': round(self.inlier_ratio, 4),
-                'model': self.model or None, 'relative_pose': pose}
+                'model': self.model or None, 'relative_pose': pose,
+                'frame_offset': int(self.frame_offset),
+                'map_entry': None if self.map_entry is None else int(self.map_entry)}
 
 
 @dataclass(frozen=True)

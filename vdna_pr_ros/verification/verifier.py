@@ -3,7 +3,8 @@ Verification of a query's best candidates within a time budget, and re-ranking.
 
 :class:`Verifier` holds the extractor and the RANSAC settings of a ``verify`` config section;
 :meth:`Verifier.verify` checks the first ``top_k`` candidates against the map's stored local
-features and stops when the budget is spent (the rest are ``skipped``); :func:`rerank` puts
+features, each on the aligned frame pairs of the two windows (:mod:`.window`), and stops when
+the budget is spent (the rest are ``skipped``); :func:`rerank` puts
 verified candidates first, each group in descriptor order. Verification is a yes/no test of a
 place hypothesis, as in RTAB-Map and ORB-SLAM, not a similarity: the inlier count grows with
 texture and view overlap, so the most-inliers candidate can be a neighbouring place.
@@ -16,8 +17,9 @@ from typing import Callable, Sequence
 
 from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
 from vdna_pr_ros.verification.geometry import (
-    GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, SKIPPED,
-    verify_pair)
+    GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
+    SKIPPED, verify_pair)
+from vdna_pr_ros.verification.window import MapPairs, QueryFrames
 
 
 def intrinsics_from_config(cfg) -> Intrinsics | None:
@@ -37,40 +39,77 @@ class Verifier:
         self.params = GeometryParams.from_config(cfg, self.extractor.norm)
         self.intrinsics = intrinsics_from_config(cfg)
 
-    def verify(self, query: LocalFeatures, entries: Sequence[int],
-               features_of: Callable[[int], LocalFeatures | None],
+    def verify(self, query: QueryFrames, entries: Sequence[int],
+               pairs_of: Callable[[int, int], MapPairs],
                k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
                budget_ms: float | None = None) -> list[PairResult]:
         """
-        Verify ``entries`` (best first) against ``query``; one PairResult per entry.
+        Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
-        Only the first ``top_k`` are verified (the others get ``off``); once ``budget_ms``
-        (default ``verify.budget_ms``; 0 = no limit) is spent, the rest get ``skipped``.
-        ``k_map`` defaults to ``k_query``: the same camera, possibly at another resolution.
+        ``pairs_of(entry, n)`` gives the entry's first ``n`` window frames, newest first (see
+        :mod:`.window`). A candidate is verified when one aligned pair is, trying the newest
+        first; it then reports that pair, otherwise its best rejected one. Only the first
+        ``top_k`` are verified (the others get ``off``); once ``budget_ms`` (default
+        ``verify.budget_ms``; 0 = no limit) is spent, the rest get ``skipped``. ``k_map``
+        defaults to ``k_query``: the same camera, possibly at another resolution.
         """
         budget = self.cfg.budget_ms if budget_ms is None else budget_ms
         k_query = k_query or self.intrinsics
         k_map = k_map or k_query
-        start = time.perf_counter()
+        deadline = time.perf_counter() + budget / 1e3 if budget > 0 else None
+        n_pairs = min(self.cfg.window_pairs or len(query), len(query))
         out = []
         for rank, entry in enumerate(entries):
             if rank >= self.cfg.top_k:
                 out.append(PairResult(OFF))
                 continue
-            if budget > 0 and (time.perf_counter() - start) * 1e3 >= budget:
+            if deadline is not None and time.perf_counter() >= deadline:
                 out.append(PairResult(SKIPPED))
                 continue
             t0 = time.perf_counter()
-            cand = features_of(int(entry))
-            if cand is None:
-                result = PairResult(NOT_AVAILABLE)
-            elif len(query) == 0 and not self.extractor.verifiable(*query.size):
-                result = PairResult(NOT_VERIFIABLE)
-            else:
-                result = verify_pair(query, cand, self.params, k_query, k_map)
+            result = self._candidate(query, pairs_of(int(entry), n_pairs), k_query, k_map,
+                                     deadline)
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
+
+    def verify_newest(self, query: LocalFeatures, entries: Sequence[int],
+                      features_of: Callable[[int], LocalFeatures | None],
+                      k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
+                      budget_ms: float | None = None) -> list[PairResult]:
+        """Verify ``entries`` on the newest frames only: ``query`` against each entry's own."""
+        return self.verify(QueryFrames.single(query), entries,
+                           lambda entry, _: [(entry, features_of(entry))], k_query, k_map,
+                           budget_ms)
+
+    def _candidate(self, query: QueryFrames, pairs: MapPairs, k_query: Intrinsics | None,
+                   k_map: Intrinsics | None, deadline: float | None) -> PairResult:
+        best = PairResult(NOT_AVAILABLE)
+        for k, (held, cand) in enumerate(pairs[:len(query)]):
+            if k and deadline is not None and time.perf_counter() >= deadline:
+                break
+            result = self._pair(query.features(k) if cand is not None else None, cand,
+                                k_query, k_map)
+            result.frame_offset, result.map_entry = k, held
+            if result.verified:
+                return result
+            if _rank(result) > _rank(best):
+                best = result
+        return best
+
+    def _pair(self, query: LocalFeatures | None, cand: LocalFeatures | None,
+              k_query: Intrinsics | None, k_map: Intrinsics | None) -> PairResult:
+        if cand is None or query is None:
+            return PairResult(NOT_AVAILABLE)
+        if len(query) == 0 and not self.extractor.verifiable(*query.size):
+            return PairResult(NOT_VERIFIABLE)
+        return verify_pair(query, cand, self.params, k_query, k_map)
+
+
+def _rank(result: PairResult) -> tuple[int, int, int]:
+    """Order of the unverified outcomes of a candidate's pairs: the most informative wins."""
+    order = {NOT_AVAILABLE: 0, NOT_VERIFIABLE: 1, REJECTED: 2}
+    return order.get(result.status, 0), result.inliers, result.matches
 
 
 def rerank(order_key: Sequence[float], results: Sequence[PairResult]) -> list[int]:

@@ -1,0 +1,116 @@
+"""Verification over the aligned frame pairs of two windows, and the node's scoring rule."""
+
+from __future__ import annotations
+
+import numpy as np
+from test_verification import plane_view, rotation, texture
+
+from vdna_pr_ros.config import VerifyConfig
+from vdna_pr_ros.evaluation.ground_truth import GroundTruth
+from vdna_pr_ros.evaluation.verified import verified_scores
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.verification import (
+    FeatureCache, FeatureExtractor, MapFrames, NOT_AVAILABLE, QueryFrames, REJECTED, VERIFIED,
+    Verifier)
+
+
+class CountingExtractor(FeatureExtractor):
+    """An ORB extractor that counts its calls (to check that frames are described once)."""
+
+    calls = 0
+
+    def extract(self, rgb):
+        """Count, then extract."""
+        type(self).calls += 1
+        return super().extract(rgb)
+
+
+def scene_pair(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return a textured view and the same scene from a camera turned by 6 degrees."""
+    scene = texture(seed)
+    return scene, plane_view(scene, rotation(6.0), np.array([0.2, 0.0, 0.05]), 2.0, 5.0)
+
+
+def test_an_older_aligned_pair_verifies_a_window_whose_newest_frames_do_not():
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    views = [scene_pair(seed) for seed in (11, 12, 13)]
+    blank = np.full_like(views[0][0], 128)  # the newest query frame sees nothing
+    query = QueryFrames(ex, [(30, blank), (20, views[1][0]), (10, views[2][0])])
+    pairs = [(7, ex.extract(views[0][1])), (6, ex.extract(views[1][1])),
+             (5, ex.extract(views[2][1]))]
+    (result,) = verifier.verify(query, [7], lambda entry, n: pairs[:n], budget_ms=0)
+    assert result.status == VERIFIED and result.frame_offset == 1 and result.map_entry == 6
+    doc = result.to_dict()
+    assert doc['frame_offset'] == 1 and doc['map_entry'] == 6
+    # the newest pair alone does not verify: what the window pairs add
+    newest = Verifier(VerifyConfig(window_pairs=1))
+    (alone,) = newest.verify(query, [7], lambda entry, n: pairs[:n], budget_ms=0)
+    assert alone.status != VERIFIED and alone.frame_offset == 0
+
+
+def test_unrelated_windows_stay_rejected_and_report_their_best_pair():
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    query = QueryFrames(ex, [(k, texture(40 + k)) for k in range(3)])
+    pairs = [(None, None), (4, ex.extract(texture(90))), (3, ex.extract(texture(91)))]
+    (result,) = verifier.verify(query, [5], lambda entry, n: pairs[:n], budget_ms=0)
+    assert result.status == REJECTED and result.frame_offset in (1, 2)
+    (none,) = verifier.verify(query, [5], lambda entry, n: [(None, None)] * n, budget_ms=0)
+    assert none.status == NOT_AVAILABLE
+
+
+def test_query_frames_are_described_once_across_windows():
+    ex = CountingExtractor()
+    cache = FeatureCache(4)
+    frames = [(s, texture(s)) for s in (1, 2, 3)]
+    first = QueryFrames(ex, frames[::-1], cache)
+    [first.features(k) for k in range(3)]
+    second = QueryFrames(ex, [(4, texture(4))] + frames[::-1][:2], cache)
+    [second.features(k) for k in range(3)]
+    assert CountingExtractor.calls == 4  # frames 1, 2, 3, then only the new frame 4
+
+
+def test_map_frames_find_the_entries_holding_a_windows_frames():
+    seq_len, n = 3, 6
+    db = MapDatabase(4, seq_len)
+    stamps = np.arange(n)[:, None] + np.arange(-seq_len + 1, 1)[None, :] + 100
+    db.extend(np.zeros((n, 4), np.float32), stamps, source='a')
+    # a second traverse with the same stamps: its frames belong to its own entries
+    db.extend(np.zeros((n, 4), np.float32), stamps, source='b')
+    frames = MapFrames(db)
+    assert frames.window_entries(4, 3) == [4, 3, 2]
+    assert frames.window_entries(n + 4, 3) == [n + 4, n + 3, n + 2]
+    assert frames.window_entries(1, 3) == [1, 0, None]  # frame 99 is no entry's newest
+    # entries out of order (an online map): found by stamp, not by position
+    db.extend(np.zeros((1, 4), np.float32), [[103, 104, 107]], source='a')
+    assert frames.window_entries(2 * n, 3) == [2 * n, 4, 3]
+
+
+def gt_of(correct: list[bool]) -> GroundTruth:
+    """Ground truth where query i's only positive is entry i when ``correct[i]``, else 99."""
+    return GroundTruth.from_lists([[i if ok else 99] for i, ok in enumerate(correct)], 100)
+
+
+def test_scores_follow_the_nodes_rule_rank_one_accepted_and_verified():
+    # four queries ranked [i, ...]; all rank-1s right but query 3's (its positive is entry 99)
+    ranked = np.array([[0, 50], [1, 51], [2, 52], [3, 53]])
+    distances = np.array([[0.1, 0.5], [0.2, 0.5], [0.3, 0.5], [0.05, 0.5]])
+    gt = gt_of([True, True, True, False])
+    precision = {'score': 'ratio', 'per_query': {'score': [0.1, 0.2, 0.3, 0.05],
+                                                 'accepted': [True, True, False, True]}}
+    verification = {'verified': np.array([[True, False], [False, True], [True, False],
+                                          [False, False]]),
+                    'inliers': np.array([[40, 0], [5, 30], [25, 0], [3, 2]]),
+                    'frame_offset': np.array([[0, -1], [-1, 0], [2, -1], [-1, -1]]),
+                    'time_ms': np.ones(4), 'statuses': {VERIFIED: 3, REJECTED: 5}}
+    scores = verified_scores(ranked, distances, gt, verification, 0.0, 20, precision)
+    plain, checked = scores['without_verification'], scores['with_verification']
+    # without: the wrong query 3 has the surest score, so nothing is retrieved at 100 %
+    assert plain['recall_at_100_precision'] == 0.0
+    assert plain['operating_point']['retrieved'] == 3
+    # with: query 1 is not verified at rank 1 (its rank 2 is: the node does not promote it)
+    assert checked['operating_point']['retrieved'] == 1  # query 0 (query 2 not accepted)
+    assert checked['recall_at_100_precision'] == 2 / 4  # queries 0 and 2 of 4 with a positive
+    assert scores['verified_queries'] == 2 and scores['verified_in_top_k'] == 3
+    assert scores['verified_by_frame_offset'] == {'0': 1, '1': 0, '2': 1}
