@@ -175,3 +175,15 @@ def test_bad_inputs_are_rejected_clearly():
     assert len(db) == 0
     with pytest.raises(ConfigError, match='entry 0 does not exist; the map has 0'):
         db.entry(0)
+
+
+def test_an_empty_map_adopts_descriptors_without_a_copy_and_grows_after(tmp_path: Path):
+    x = np.random.default_rng(3).normal(size=(6, 8)).astype(np.float32)
+    db = MapDatabase(8, 2)
+    db.extend(x, np.arange(12).reshape(6, 2), adopt=True)
+    assert np.shares_memory(db.descriptors, x)  # map building holds a traverse once
+    db.extend(x[:2] + 1, np.arange(4).reshape(2, 2) + 100, adopt=True)  # not empty: a copy
+    assert len(db) == 8 and not np.shares_memory(db.descriptors, x)
+    assert np.array_equal(db.descriptors[:6], x) and np.array_equal(db.descriptors[6:], x[:2] + 1)
+    db.save(tmp_path / 'm.pt')
+    assert np.array_equal(MapDatabase.load(tmp_path / 'm.pt').descriptors, db.descriptors)

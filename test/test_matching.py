@@ -226,6 +226,28 @@ def test_match_traverse_recovers_a_shifted_domain_and_accepts_correct_matches():
     assert np.all(np.diff(seq.scores, axis=1)[np.isfinite(seq.scores[:, 1:])] >= 0)
 
 
+@pytest.mark.parametrize('normalisation', ['none', 'standardise', 'whiten:16'])
+def test_in_place_map_normalisation_changes_no_result(normalisation):
+    rng = np.random.default_rng(21)
+    places = rng.normal(0, 1, (300, 48))
+    map_desc = (places + rng.normal(0, 0.5, places.shape)).astype(np.float32)
+    query_desc = (places + 2.0 + rng.normal(0, 0.5, places.shape)).astype(np.float32)
+    cfg = MatchingConfig(normalisation=normalisation, shortlist=20, warmup=5)
+    copy = map_desc.copy()
+    kept = match_traverse(map_desc, query_desc, cfg, k=5)
+    assert np.array_equal(map_desc, copy)  # the default leaves the caller's array alone
+    consumed = match_traverse(map_desc, query_desc, cfg, k=5, overwrite_map=True)
+    for field in ('indices', 'scores', 'distances', 'accepted', 'ratio', 'consistency'):
+        assert np.array_equal(getattr(kept, field), getattr(consumed, field),
+                              equal_nan=field != 'accepted'), field
+    stats = DomainStats.from_descriptors(copy, normalisation)
+    if normalisation == 'standardise':
+        assert np.array_equal(map_desc, stats.apply(copy))  # normalised where it lay
+    big = np.repeat(copy, 200, axis=0)  # more rows than one chunk of apply()
+    out = np.empty((len(big), stats.mean.shape[0]), np.float32)
+    assert np.array_equal(stats.apply(big, out=out), stats.apply(big))
+
+
 def test_check_matching_rejects_bad_settings():
     for change, text in (({'normalisation': 'zscore'}, 'expected none'),
                          ({'query_stats': 'future'}, 'query_stats'),

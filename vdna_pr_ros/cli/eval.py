@@ -120,7 +120,7 @@ def command(args: argparse.Namespace) -> int:
             method, *sides, gt_spec, map_len, query_len, dataset=args.dataset or map_spec.path,
             descriptor={'backbone': backbone.describe(),
                         'calibration': None if calib is None else calib.source},
-            matching=cfg.matching)
+            matching=cfg.matching, overwrite_map=True)
         if args.verify:
             pairs = _source_pairs(map_spec.open_frames(), cfg, window_frames(sides[0], map_len),
                                   results)

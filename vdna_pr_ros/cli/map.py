@@ -86,28 +86,30 @@ def command(args: argparse.Namespace) -> int:
     notes = f'domain calibration on the map traverse {spec.path}' if domain else \
         f'calibration {cfg.vdna.calibration}'
     db = build_map(windows, method, descriptor_config(cfg, backbone, calib, method, seq_len),
-                   seq_len, args.every_n_windows or cfg.maps.every_n, notes)
+                   seq_len, args.every_n_windows or cfg.maps.every_n, notes, args.robot,
+                   args.session or str(spec.path))
+    summary = windows.meta.get('source_summary', '')
+    del windows  # the map holds the descriptors now: one copy of the traverse in memory
     local = 'none'
     if cfg.verify.features != 'none':  # before merging: frame indices are this source's
         k = intrinsics_from_config(cfg.verify)
         count = attach_map_features(db, spec.open_frames(), FeatureExtractor.from_config(
             cfg.verify), list(k[:4]) if k else None)
         local = f'{cfg.verify.features} for {count}/{len(db)} entries'
-    db = _sessions(db, base, cfg, args, spec.path)
+    db = _sessions(db, base, cfg, spec.path)
     attach_statistics(db, cfg.matching.normalisation)
     db.save(args.out)
     print(f'map {db.map_id}: {len(db)} entries, dim {db.dim}, L={seq_len}, method '
           f'{method.name}, poses {"yes" if db.has_poses else "no"}, local features {local}, '
           f'normalisation statistics {cfg.matching.normalisation}; {notes}')
-    print(windows.meta.get('source_summary', ''))
+    print(summary)
     print(f'wrote {args.out}')
     return 0
 
 
-def _sessions(db: MapDatabase, base: MapDatabase | None, cfg, args, source: str) -> MapDatabase:
-    """Label the new session, make it compact, and append it to ``base`` if given."""
-    labelled = merge_maps([db], [args.robot], [args.session or str(source)], notes=db.notes)
-    labelled.map_id, labelled.created = db.map_id, db.created
+def _sessions(db: MapDatabase, base: MapDatabase | None, cfg, source: str) -> MapDatabase:
+    """Make the new (labelled) session compact, and append it to ``base`` if given."""
+    labelled = db
     if base is not None and base.projection is not None:
         labelled = labelled.with_projection(base.projection)  # the old map's projection
     elif base is None and cfg.maps.compact_dim > 0:

@@ -128,19 +128,21 @@ def window_frames(side: Side, seq_len: int) -> np.ndarray:
 
 
 def rank_windows(method: Method, map_side: Side, query_side: Side, map_len: int,
-                 query_len: int, k: int, matching: MatchingConfig | None = None):
+                 query_len: int, k: int, matching: MatchingConfig | None = None,
+                 overwrite_map: bool = False):
     """
     Return (distances, indices, matching outcome) of the k best map windows of every query.
 
     Descriptor methods meet here, both sides' windows in stream order; with ``matching`` the
     queries go through normalisation, sequence matching and acceptance (the node's stages),
     and the outcome feeds the precision block. Matchers rank whole traverses themselves.
+    ``overwrite_map`` lets the matching normalise the map's descriptors in place.
     """
     if isinstance(map_side, TraverseWindows):
         db, queries = map_side.descriptors, query_side.descriptors
         if matching is not None:
             from vdna_pr_ros.evaluation.matched import matched_ranking
-            return matched_ranking(db, queries, matching, k)
+            return matched_ranking(db, queries, matching, k, overwrite_map=overwrite_map)
         return (*exact_knn(db, queries, k), None)
     return (*method.rank(map_side, query_side, map_len, query_len, k), None)
 
@@ -158,18 +160,21 @@ def evaluate_method(method: Method, map_side: Side, query_side: Side,
                     gt_spec: GroundTruthSpec, map_len: int, query_len: int,
                     dataset: str = '', descriptor: dict | None = None,
                     extra: dict | None = None, k: int = max(RECALL_VALUES),
-                    matching: MatchingConfig | None = None) -> tuple[dict, GroundTruth]:
+                    matching: MatchingConfig | None = None,
+                    overwrite_map: bool = False) -> tuple[dict, GroundTruth]:
     """
     Rank the ``k`` best and score; return the results (evaluation.report) and window GT.
 
     With ``matching`` (and a method with descriptors) the queries go through normalisation,
     sequence matching and acceptance in stream order, and the results gain ``precision``.
+    ``overwrite_map``: the map side's descriptors are not used afterwards (normalised in place,
+    so the traverse is held once).
     """
     from vdna_pr_ros.evaluation.matched import describe_matching, precision_block
     map_ids = window_ids(map_side, map_len)
     t0 = time.perf_counter()
     distances, ranked, found = rank_windows(method, map_side, query_side, map_len, query_len,
-                                            min(k, len(map_ids)), matching)
+                                            min(k, len(map_ids)), matching, overwrite_map)
     elapsed = time.perf_counter() - t0
     if found is not None:
         descriptor = {**(descriptor or {}), 'matching': describe_matching(matching)}

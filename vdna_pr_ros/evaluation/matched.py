@@ -24,10 +24,11 @@ from vdna_pr_ros.matching.stream import match_traverse, TraverseMatch
 
 def matched_ranking(map_desc: np.ndarray, query_desc: np.ndarray, cfg: MatchingConfig, k: int,
                     stored_stats: DomainStats | None = None,
-                    calibrated_ratio: float | None = None,
+                    calibrated_ratio: float | None = None, overwrite_map: bool = False,
                     ) -> tuple[np.ndarray, np.ndarray, TraverseMatch]:
     """Return ``(scores, indices, match)``: (Q, k) best sequence score first."""
-    found = match_traverse(map_desc, query_desc, cfg, k, stored_stats, calibrated_ratio)
+    found = match_traverse(map_desc, query_desc, cfg, k, stored_stats, calibrated_ratio,
+                           overwrite_map=overwrite_map)
     return found.scores, found.indices, found
 
 

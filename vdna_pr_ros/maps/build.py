@@ -85,8 +85,14 @@ def map_calibration(db: MapDatabase) -> Calibration:
 
 
 def build_map(windows: TraverseWindows, method: Method, config: dict, seq_len: int,
-              every_n: int = 1, notes: str = '') -> MapDatabase:
-    """One map entry per ``every_n``-th window of a streamed traverse."""
+              every_n: int = 1, notes: str = '', robot: str = '',
+              session: str = '') -> MapDatabase:
+    """
+    One map entry per ``every_n``-th window of a streamed traverse, labelled robot / session.
+
+    The map takes the windows' descriptor array as its storage (no copy): ``windows`` must not
+    be changed afterwards.
+    """
     keep = slice(None, None, max(1, every_n))  # a view: the descriptors are not copied
     frames = windows.window_frames[keep]
     poses = None
@@ -101,7 +107,8 @@ def build_map(windows: TraverseWindows, method: Method, config: dict, seq_len: i
     names = np.asarray(windows.names, dtype=object)
     db.extend(windows.descriptors[keep], windows.stamps_ns[frames],
               source=meta.get('source', ''), topic=meta.get('topic', ''),
-              frame_names=names[frames], frame_indices=frames, poses=poses)
+              frame_names=names[frames], frame_indices=frames, poses=poses, robot=robot,
+              session=session, adopt=True)
     logger.info('map: %d entries of dim %d from %d frames (%s)', len(db), db.dim,
                 len(windows), method.name)
     return db

@@ -149,7 +149,10 @@ class _Rows:
         self._buf = initial
         self._n = initial.shape[0]
 
-    def extend(self, rows: np.ndarray) -> None:
+    def extend(self, rows: np.ndarray, adopt: bool = False) -> None:
+        if adopt and self._n == 0:  # take the caller's array as the buffer: no copy
+            self._buf, self._n = rows, rows.shape[0]
+            return
         need = self._n + rows.shape[0]
         if need > self._buf.shape[0]:
             cap = max(need, int(self._buf.shape[0] * 1.5) + 16)
@@ -376,13 +379,16 @@ class MapDatabase:
     def extend(self, descriptors: Any, stamps_ns: Any, source: str | Sequence[str] = '',
                topic: str | Sequence[str] = '', frame_names: Any = None,
                frame_indices: Any = None, poses: Any = None, robot: str | Sequence[str] = '',
-               session: str | Sequence[str] = '') -> range:
+               session: str | Sequence[str] = '', adopt: bool = False) -> range:
         """
         Add n entries at once; arrays are (n, dim), (n, seq_len) and (n, 7); return indices.
 
         ``source``/``topic``/``robot``/``session``: one string for all entries or one per
         entry. Full descriptors are projected on a compact map. ``frame_names``,
         ``frame_indices`` and ``poses`` may be None (unknown); pose rows may be NaN.
+        ``adopt``: an empty map keeps ``descriptors`` (float32, C-contiguous) as its storage
+        instead of a copy; the caller must not change the array afterwards (map building:
+        a whole traverse's windows are held once).
         """
         desc = self.project(descriptors, 'map descriptors')
         n = desc.shape[0]
@@ -404,7 +410,7 @@ class MapDatabase:
                           (self._poses, pose_arr), (self._source_ids, src),
                           (self._topic_ids, top),
                           *((self._label_ids[k], labels[k]) for k in LABELS)):
-            rows.extend(new)
+            rows.extend(new, adopt and rows is self._desc)
         if self.local_features is not None:
             self.local_features.pad_to(len(self))
         return range(start, start + n)

@@ -486,6 +486,30 @@ class SearchIndex:
             k_factor=(shortlist + 0.5) / k, base_index_params=pre)
 
 
+class ArrayKnn:
+    """
+    Exact L2 search over a caller's descriptor array, without copying it into an index.
+
+    The same brute-force scan and distances as a ``flat`` :class:`SearchIndex`; the array is
+    checked once (shape, finite values) and then searched as it is, one batch of queries at a
+    time (evaluations match a whole traverse's windows in stream order).
+    """
+
+    def __init__(self, db: Any) -> None:
+        """Check ``db`` (n, dim) once; a float32 C-contiguous array is used without a copy."""
+        self.db = as_descriptor_matrix(db, np.shape(db)[-1], 'map descriptors')
+        if self.db.shape[0] == 0:
+            raise DatasetError('cannot search an empty map: it has no descriptors')
+
+    def search(self, queries: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Return ``(distances, indices)`` of the ``k`` nearest rows (true L2, ascending)."""
+        q = np.ascontiguousarray(queries, np.float32).reshape(-1, self.db.shape[1])
+        k = min(_positive_int('k', k), self.db.shape[0])
+        dist2, idx = _faiss_call('search the descriptors', lambda: faiss.knn(q, self.db, k))
+        return (np.sqrt(np.maximum(dist2, 0.0)).astype(np.float32),
+                idx.astype(np.int64, copy=False))
+
+
 def exact_knn(db: Any, queries: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     """
     (distances, indices) of the ``k`` nearest rows of ``db`` for every query: exact L2.
@@ -493,11 +517,5 @@ def exact_knn(db: Any, queries: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
     The same brute-force scan and distances as a ``flat`` :class:`SearchIndex`, without
     copying ``db`` into an index (evaluations rank a whole traverse once).
     """
-    db = as_descriptor_matrix(db, np.shape(db)[-1], 'map descriptors')
-    q = as_descriptor_matrix(queries, db.shape[1], 'queries')
-    if db.shape[0] == 0:
-        raise DatasetError('cannot search an empty map: it has no descriptors')
-    k = min(_positive_int('k', k), db.shape[0])
-    dist2, idx = _faiss_call('search the descriptors', lambda: faiss.knn(q, db, k))
-    return (np.sqrt(np.maximum(dist2, 0.0)).astype(np.float32),
-            idx.astype(np.int64, copy=False))
+    knn = ArrayKnn(db)
+    return knn.search(as_descriptor_matrix(queries, knn.db.shape[1], 'queries'), k)

@@ -100,18 +100,30 @@ class DomainStats:
         """Return the variance added before dividing (:data:`SHRINK`); the map's serves both."""
         return SHRINK * float(np.median(self.variance())) + 1e-12
 
-    def apply(self, x: np.ndarray, floor: float | None = None) -> np.ndarray:
-        """Normalise ``x`` (n, dim) with these statistics; float32 (n, k)."""
+    def apply(self, x: np.ndarray, floor: float | None = None,
+              out: np.ndarray | None = None) -> np.ndarray:
+        """
+        Normalise ``x`` (n, dim) with these statistics; float32 (n, k).
+
+        ``out`` (float32 (n, k), may be ``x`` itself) receives the result in place of a new
+        array: an evaluation normalises a whole traverse's windows without a second copy.
+        """
         if self.kind == 'none':
-            return np.ascontiguousarray(x, np.float32)
+            if out is None:
+                return np.ascontiguousarray(x, np.float32)
+            out[...] = x
+            return out
         floor = self.floor() if floor is None else floor
         x = np.asarray(x)
         step = max(1, (32 << 20) // (8 * max(x.shape[-1], 1)))
-        if x.shape[0] <= step:
+        if out is None and x.shape[0] <= step:
             return self.apply_projected(self.project(x), floor)
-        # bounded float64 temporaries for large maps
-        return np.concatenate([self.apply_projected(self.project(x[i:i + step]), floor)
-                               for i in range(0, x.shape[0], step)])
+        if out is None:
+            out = np.empty((x.shape[0], self.mean.shape[0]), np.float32)
+        # bounded float64 temporaries for large maps; rows are read before they are written
+        for i in range(0, x.shape[0], step):
+            out[i:i + step] = self.apply_projected(self.project(x[i:i + step]), floor)
+        return out
 
     def apply_projected(self, y: np.ndarray, floor: float) -> np.ndarray:
         """Normalise already projected values ``y`` (n, k)."""

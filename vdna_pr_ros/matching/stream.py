@@ -90,9 +90,9 @@ class MatchingStream:
         self.acceptor = Acceptor(cfg.accept_score, self.ratio, cfg.neighbourhood, cfg.agree_k,
                                  cfg.agree_m, float(speeds.min()), float(speeds.max()))
 
-    def normalise_map(self, desc: np.ndarray) -> np.ndarray:
-        """Return the map entries in the normalised space the search runs in."""
-        return self.map_stats.apply(desc)
+    def normalise_map(self, desc: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """Return the map entries in the normalised space the search runs in (into ``out``)."""
+        return self.map_stats.apply(desc, out=out)
 
     def reset(self) -> None:
         """Restart sequence and agreement after a window reset; statistics are kept."""
@@ -140,13 +140,16 @@ class TraverseMatch:
 def match_traverse(map_desc: np.ndarray, query_desc: np.ndarray, cfg: MatchingConfig, k: int,
                    stored_stats: DomainStats | None = None,
                    calibrated_ratio: float | None = None,
-                   resets: np.ndarray | None = None) -> TraverseMatch:
+                   resets: np.ndarray | None = None,
+                   overwrite_map: bool = False) -> TraverseMatch:
     """
     Match query windows (in stream order) against map windows exactly as the node does.
 
     ``resets`` (Q,) bool marks windows that start a new sequence (after a gap).
+    ``overwrite_map`` normalises ``map_desc`` in place (a float32 array the caller no longer
+    needs), so a whole traverse is held once; the search scans it without an index copy.
     """
-    from vdna_pr_ros.maps.search import SearchIndex
+    from vdna_pr_ros.maps.search import ArrayKnn
     map_desc = np.asarray(map_desc, np.float32)
     stats = map_statistics(cfg, map_desc, stored_stats)
     batch = None
@@ -154,9 +157,10 @@ def match_traverse(map_desc: np.ndarray, query_desc: np.ndarray, cfg: MatchingCo
         batch = DomainStats.from_descriptors(query_desc, cfg.normalisation) \
             if stats.projection is None else _batch_with_projection(stats, query_desc)
     stream = MatchingStream(cfg, stats, calibrated_ratio, batch)
-    normalised_map = stream.normalise_map(map_desc)
-    index = SearchIndex(normalised_map.shape[1], kind='flat')
-    index.add(normalised_map)
+    in_place = overwrite_map and map_desc.flags.writeable and map_desc.flags.c_contiguous \
+        and stats.projection is None
+    normalised_map = stream.normalise_map(map_desc, out=map_desc if in_place else None)
+    index = ArrayKnn(normalised_map)
     n_map = normalised_map.shape[0]
 
     def search(query: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
