@@ -142,13 +142,24 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def save_artefact(path: str | Path, kind: str, version: int, meta: dict, tensors: dict) -> None:
-    """Write ``{'meta': ..., 'tensors': ...}`` atomically with torch.save."""
+def save_artefact(path: str | Path, kind: str, version: int, meta: dict, tensors: dict,
+                  pages: Any = None) -> None:
+    """
+    Write ``{'meta': ..., 'tensors': ...}`` atomically with torch.save.
+
+    ``pages`` (a :class:`vdna_pr_ros.pipeline.spill.MappedPages`): tensors lying in those
+    memory maps have their pages dropped as they are written (spilled map descriptors).
+    """
     import torch  # lazy: lets torch-free modules (evaluation) use atomic_path
 
     payload = {'meta': {'kind': kind, 'format_version': version, **meta}, 'tensors': tensors}
     with atomic_path(path) as tmp:
-        torch.save(payload, tmp)
+        if pages is None:
+            torch.save(payload, tmp)
+        else:
+            from vdna_pr_ros.pipeline.spill import ReleasingWriter
+            with open(tmp, 'wb') as file:
+                torch.save(payload, ReleasingWriter(file, pages))
 
 
 def load_artefact(path: str | Path, kind: str, version: int,
@@ -182,12 +193,13 @@ def load_artefact(path: str | Path, kind: str, version: int,
     return meta, payload.get('tensors', {})
 
 
-def tensors_checksum(tensors: dict) -> str:
+def tensors_checksum(tensors: dict, pages: Any = None) -> str:
     """
     SHA-256 over every tensor's name, dtype, shape and bytes, in name order.
 
     Generic over whatever arrays a file holds, so optional arrays that other writers add are
-    covered as well (torch tensors or numpy arrays).
+    covered as well (torch tensors or numpy arrays). ``pages`` (MappedPages): memory-mapped
+    tensors are dropped from memory once hashed.
     """
     digest = hashlib.sha256()
     for name in sorted(tensors):
@@ -196,6 +208,8 @@ def tensors_checksum(tensors: dict) -> str:
         arr = np.ascontiguousarray(arr)
         digest.update(f'{name}|{arr.dtype.str}|{arr.shape}|'.encode())
         digest.update(memoryview(arr.reshape(-1).view(np.uint8)))
+        if pages is not None:
+            pages.release_array(arr)
     return digest.hexdigest()
 
 

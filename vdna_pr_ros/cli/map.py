@@ -80,25 +80,28 @@ def command(args: argparse.Namespace) -> int:
                           'needs a descriptor method such as vdna-quantile or vdna-pr')
     seq_len = cfg.vdna.seq_len
     encoder = FrameEncoder(backbone, calib, method.local_layer, method.needs)
+    # the window descriptors are spilled to the scratch folder and memory-mapped until the
+    # map is saved: a map build holds one chunk of them at a time (pipeline/spill.py)
     with scratch_dir(None) as scratch:
         windows = describe_traverse(spec, encoder, method, seq_len, cfg.backbone.batch_size,
-                                    scratch, args.cache_dir, fit=True)
-    notes = f'domain calibration on the map traverse {spec.path}' if domain else \
-        f'calibration {cfg.vdna.calibration}'
-    db = build_map(windows, method, descriptor_config(cfg, backbone, calib, method, seq_len),
-                   seq_len, args.every_n_windows or cfg.maps.every_n, notes, args.robot,
-                   args.session or str(spec.path))
-    summary = windows.meta.get('source_summary', '')
-    del windows  # the map holds the descriptors now: one copy of the traverse in memory
-    local = 'none'
-    if cfg.verify.features != 'none':  # before merging: frame indices are this source's
-        k = intrinsics_from_config(cfg.verify)
-        count = attach_map_features(db, spec.open_frames(), FeatureExtractor.from_config(
-            cfg.verify), list(k[:4]) if k else None)
-        local = f'{cfg.verify.features} for {count}/{len(db)} entries'
-    db = _sessions(db, base, cfg, spec.path)
-    attach_statistics(db, cfg.matching.normalisation)
-    db.save(args.out)
+                                    scratch, args.cache_dir, fit=True, spill=True)
+        notes = f'domain calibration on the map traverse {spec.path}' if domain else \
+            f'calibration {cfg.vdna.calibration}'
+        db = build_map(windows, method,
+                       descriptor_config(cfg, backbone, calib, method, seq_len), seq_len,
+                       args.every_n_windows or cfg.maps.every_n, notes, args.robot,
+                       args.session or str(spec.path))
+        summary = windows.meta.get('source_summary', '')
+        del windows
+        local = 'none'
+        if cfg.verify.features != 'none':  # before merging: frame indices are this source's
+            k = intrinsics_from_config(cfg.verify)
+            count = attach_map_features(db, spec.open_frames(), FeatureExtractor.from_config(
+                cfg.verify), list(k[:4]) if k else None)
+            local = f'{cfg.verify.features} for {count}/{len(db)} entries'
+        db = _sessions(db, base, cfg, spec.path)
+        attach_statistics(db, cfg.matching.normalisation)
+        db.save(args.out)
     print(f'map {db.map_id}: {len(db)} entries, dim {db.dim}, L={seq_len}, method '
           f'{method.name}, poses {"yes" if db.has_poses else "no"}, local features {local}, '
           f'normalisation statistics {cfg.matching.normalisation}; {notes}')

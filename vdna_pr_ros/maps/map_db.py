@@ -16,7 +16,10 @@ File format (one file, written atomically by :func:`vdna_pr_ros.artefacts.save_a
     ``topic_names`` (lists of distinct strings, indexed by ``source_ids`` / ``topic_ids``),
     ``frame_names`` (flat list of n * seq_len strings, row-major; ``''`` when unknown).
 ``tensors``
-    ``descriptors`` float32 (n, dim); ``stamps_ns`` int64 (n, seq_len), the window's frame
+    ``descriptors.00000``, ``descriptors.00001``, ... float32 (rows, dim): the descriptors in
+    consecutive row chunks of at most 64 MB (``meta['descriptor_chunks']`` of them), so a map
+    larger than memory is written and read a chunk at a time (version 2 files hold one
+    ``descriptors`` tensor (n, dim) instead, and still load); ``stamps_ns`` int64 (n, seq_len), the window's frame
     stamps in nanoseconds; ``frame_indices`` int64 (n, seq_len), each frame's index within
     its source (-1 when unknown); ``poses`` float64 (n, 7), ``x y z qx qy qz qw`` (metres in
     the map frame, quaternion in ROS order), a row of NaN when the pose is unknown;
@@ -60,6 +63,7 @@ import logging
 from pathlib import Path
 from typing import Any, Sequence
 import uuid
+import warnings
 
 import numpy as np
 import torch
@@ -69,14 +73,16 @@ from vdna_pr_ros.errors import (
     ArtefactFormatError, ConfigError, IncompatibleArtefactError)
 from vdna_pr_ros.maps.compact import CompactProjection, index_options
 from vdna_pr_ros.maps.search import as_descriptor_matrix, SearchIndex
+from vdna_pr_ros.pipeline.spill import chunked_rows, MappedPages
 from vdna_pr_ros.verification.store import LocalFeatureStore, TENSORS as LF_TENSORS
 
 LOG = logging.getLogger(__name__)
 
 MAP_KIND = 'map'
-MAP_FORMAT_VERSION = 2
-#: Older format versions that still load (version 1: no checksum, no parent_id).
-MAP_OLDER_VERSIONS = (1,)
+MAP_FORMAT_VERSION = 3
+#: Older format versions that still load (1: no checksum, no parent_id; 2: one descriptors
+#: tensor).
+MAP_OLDER_VERSIONS = (1, 2)
 #: Optional per-entry labels (robot and session), stored like sources and topics.
 LABELS = ('robot', 'session')
 _MISSING = object()
@@ -544,7 +550,7 @@ class MapDatabase:
             arrays.update({f'normalisation.{k}': v for k, v in norm_arrays.items()})
         if self.acceptance:
             meta['acceptance'] = plain_config(dict(self.acceptance), 'acceptance')
-        tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+        tensors = {k: _tensor(v) for k, v in arrays.items()}
         if self.local_features is not None:
             self.local_features.pad_to(len(self))
             meta['local_features'] = self.local_features.meta()
@@ -562,8 +568,14 @@ class MapDatabase:
         self.map_id, self.parent_id = str(uuid.uuid4()), self.map_id
         try:
             meta, tensors = self._payload()
-            meta['checksum'] = tensors_checksum(tensors)
-            save_artefact(path, MAP_KIND, MAP_FORMAT_VERSION, meta, tensors)
+            desc = self._desc.view
+            chunks = chunked_rows(desc)
+            del tensors['descriptors']
+            tensors.update({f'descriptors.{i:05d}': _tensor(c) for i, c in enumerate(chunks)})
+            meta['descriptor_chunks'] = len(chunks)
+            pages = MappedPages([desc])  # spilled descriptors: one chunk resident at a time
+            meta['checksum'] = tensors_checksum(tensors, pages)
+            save_artefact(path, MAP_KIND, MAP_FORMAT_VERSION, meta, tensors, pages)
         except BaseException:
             self.map_id, self.parent_id = previous
             raise
@@ -596,7 +608,8 @@ class MapDatabase:
         expected = {'descriptors': ((n, db.dim), np.float32), 'stamps_ns': ((n, length), np.int64),
                     'frame_indices': ((n, length), np.int64), 'poses': ((n, 7), np.float64),
                     'source_ids': ((n,), np.int32), 'topic_ids': ((n,), np.int32)}
-        arr = {k: tensors[k].numpy() for k in expected}
+        arr = {k: tensors[k].numpy() for k in expected if k != 'descriptors'}
+        arr['descriptors'] = _descriptor_rows(meta, tensors, n, db.dim)
         bad = {k: (a.shape, str(a.dtype)) for k, a in arr.items()
                if a.shape != expected[k][0] or a.dtype != expected[k][1]}
         sources, topics = list(meta['source_names']), list(meta['topic_names'])
@@ -667,6 +680,33 @@ def _verify_checksum(path: str | Path, meta: dict, tensors: dict) -> None:
             f'map file {str(path)!r} is damaged: its arrays do not match the checksum written '
             f'with them (sha256 {found[:12]}..., expected {str(stored)[:12]}...); rebuild it or '
             'restore a copy')
+
+
+def _tensor(arr: np.ndarray) -> torch.Tensor:
+    """A tensor sharing ``arr``'s memory (read-only spilled descriptors included)."""
+    with warnings.catch_warnings():
+        # torch warns that writing through a read-only array is undefined; nothing writes
+        warnings.filterwarnings('ignore', 'The given NumPy array is not writable')
+        return torch.from_numpy(np.ascontiguousarray(arr))
+
+
+def _descriptor_rows(meta: dict, tensors: dict, n: int, dim: int) -> np.ndarray:
+    """The (n, dim) descriptors of a payload: one tensor (version <= 2) or row chunks."""
+    chunks = meta.get('descriptor_chunks')
+    if chunks is None:
+        return tensors['descriptors'].numpy()
+    out = np.empty((n, dim), np.float32)
+    at = 0
+    for i in range(int(chunks)):
+        # popped: each chunk is freed once copied, so loading holds the map about once
+        part = tensors.pop(f'descriptors.{i:05d}').numpy()
+        if part.ndim != 2 or part.shape[1] != dim or at + part.shape[0] > n:
+            raise ValueError(f'descriptor chunk {i} has shape {part.shape} for {n} x {dim}')
+        out[at:at + part.shape[0]] = part
+        at += part.shape[0]
+    if at != n:
+        raise ValueError(f'descriptor chunks hold {at} rows for {n} entries')
+    return out
 
 
 def _check_finite(descriptors: np.ndarray, poses: np.ndarray) -> None:

@@ -55,6 +55,7 @@ import numpy as np
 
 from vdna_pr_ros.errors import (
     ActivationError, ConfigError, DatasetError, IncompatibleArtefactError)
+from vdna_pr_ros.pipeline.spill import row_chunks
 
 LOG = logging.getLogger(__name__)
 
@@ -101,9 +102,9 @@ def as_descriptor_matrix(x: Any, dim: int, what: str = 'descriptors') -> np.ndar
             f'{what}: descriptor dimension {arr.shape[1]!r} does not match the index/map '
             f'dimension {dim!r}; were they computed with another backbone, neuron selection '
             f'or method?')
-    step = max(1, (64 << 20) // max(1, 4 * dim))  # bounded temporaries for huge maps
-    bad = sum(int(np.count_nonzero(~np.isfinite(arr[i:i + step]).all(axis=1)))
-              for i in range(0, arr.shape[0], step))
+    # bounded temporaries for huge maps; spilled (memory-mapped) rows are dropped once checked
+    bad = sum(int(np.count_nonzero(~np.isfinite(rows).all(axis=1)))
+              for _, rows in row_chunks(arr))
     if bad:
         raise ActivationError(f'{what}: {bad} of {arr.shape[0]} row(s) contain NaN or inf')
     return np.ascontiguousarray(arr)

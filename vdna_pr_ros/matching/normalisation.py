@@ -28,6 +28,7 @@ import numpy as np
 
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.matching import kernels
+from vdna_pr_ros.pipeline.spill import row_chunks
 
 KINDS = ('none', 'center', 'standardise', 'whiten')
 #: Variance floor, as a fraction of the median variance: near-constant dimensions (dead
@@ -75,9 +76,9 @@ class DomainStats:
         stats = cls(name, np.zeros(0), np.zeros(0), int(x.shape[0]), projection)
         # float64 moments in chunks: a 100k-entry map never needs a float64 copy
         total = sq = 0.0
-        step = max(1, (32 << 20) // (8 * x.shape[1]))
-        for start in range(0, x.shape[0], step):
-            y = stats.project(x[start:start + step])
+        step = max(1, (32 << 20) // (8 * x.shape[1]))  # 32 MB of float64 per chunk
+        for _, rows in row_chunks(x, rows=step):  # spilled map rows are dropped once read
+            y = stats.project(rows)
             total, sq = total + y.sum(axis=0), sq + (y * y).sum(axis=0)
         stats.mean, stats.sq_mean = total / x.shape[0], sq / x.shape[0]
         return stats

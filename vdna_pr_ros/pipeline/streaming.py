@@ -16,9 +16,11 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from pathlib import Path
 import threading
 import time
 from typing import Any, Iterable
+import uuid
 
 import numpy as np
 import torch
@@ -27,6 +29,7 @@ from vdna_pr_ros.errors import ActivationError, ConfigError
 from vdna_pr_ros.methods import Method, WINDOW_CHUNK, WindowBatch
 from vdna_pr_ros.pipeline.features import FrameBatch, FrameEncoder, thumbnail
 from vdna_pr_ros.pipeline.heap import release_free_memory
+from vdna_pr_ros.pipeline.spill import DiskRows
 from vdna_pr_ros.vdna.window import SlidingWindow
 
 #: Reasons :meth:`StreamingWindow.push` may report for emptying the window first.
@@ -193,18 +196,22 @@ class _Rows:
 
 def describe_stream(batches: Iterable[FrameBatch], method: Method, seq_len: int,
                     keep_thumbs: bool = False, chunk: int = WINDOW_CHUNK,
-                    expected_windows: int | None = None) -> TraverseWindows:
+                    expected_windows: int | None = None,
+                    spill_dir: Path | None = None) -> TraverseWindows:
     """
     Push frame batches through a :class:`StreamingWindow`; describe every full window.
 
     Windows are described ``chunk`` at a time, so memory stays at L frames plus ``chunk``
     windows of features however long the stream is; the descriptors are written into one
     array (sized by ``expected_windows`` when known). ``keep_thumbs`` keeps every frame's
-    thumbnail (plots), which needs the batches to carry them.
+    thumbnail (plots), which needs the batches to carry them. With ``spill_dir`` the
+    descriptors go to a file there instead and come back memory-mapped (:mod:`.spill`: a map
+    build holds none of them in memory).
     """
     window = StreamingWindow(seq_len, ordered=False)
     pending: list[WindowBatch] = []
-    rows = _Rows(expected_windows)
+    rows = _Rows(expected_windows) if spill_dir is None else \
+        DiskRows(Path(spill_dir) / f'windows-{uuid.uuid4().hex}.f32')
     frames, stamps, names, thumbs = [], [], [], []
 
     def flush() -> None:

@@ -314,33 +314,37 @@ def traverse_features(spec: SourceSpec, encoder: FrameEncoder, batch_size: int =
 
 
 def windows_of(feats: TraverseFeatures, method: Method, seq_len: int,
-               keep_thumbs: bool = False) -> TraverseWindows:
+               keep_thumbs: bool = False, spill_dir: Path | None = None) -> TraverseWindows:
     """Window descriptors of cached features, streamed through the same window as live."""
     needs = set(method.needs) | ({'thumbs'} if keep_thumbs else set())
     windows = describe_stream(feats.iter_batches(needs), method, seq_len, keep_thumbs,
-                              expected_windows=max(1, len(feats) - seq_len + 1))
+                              expected_windows=max(1, len(feats) - seq_len + 1),
+                              spill_dir=spill_dir)
     windows.poses, windows.meta = feats.poses, dict(feats.meta)
     return windows
 
 
 def traverse_windows(spec: SourceSpec, encoder: FrameEncoder, method: Method, seq_len: int,
                      batch_size: int = 8, cache_dir: str | Path | None = None,
-                     keep_thumbs: bool = False, progress: bool = True) -> TraverseWindows:
+                     keep_thumbs: bool = False, progress: bool = True,
+                     spill_dir: Path | None = None) -> TraverseWindows:
     """
     Window descriptors of a source, streamed: frames -> encoder -> window -> ``method``.
 
     Only the features ``encoder.needs`` are computed; memory holds L frames and the
     descriptors, never the traverse's counts. With ``cache_dir`` the per-frame features are
-    cached on disk first (and reused by later calls with the same key).
+    cached on disk first (and reused by later calls with the same key). With ``spill_dir``
+    the descriptors are kept in a file there, memory-mapped (map building).
     """
     if cache_dir:
         feats = traverse_features(spec, encoder, batch_size, cache_dir, progress)
-        return windows_of(feats, method, seq_len, keep_thumbs)
+        return windows_of(feats, method, seq_len, keep_thumbs, spill_dir)
     source = spec.open_frames()
     batches = encode_frames(encoder, source, batch_size, spec.path, progress, _total(source))
     total = _total(source)
     windows = describe_stream(batches, method, seq_len, keep_thumbs,
-                              expected_windows=None if not total else max(1, total - seq_len + 1))
+                              expected_windows=None if not total else max(1, total - seq_len + 1),
+                              spill_dir=spill_dir)
     windows.meta = _source_meta(source, spec, encoder)
     windows.poses = _poses(source, spec, windows.stamps_ns, windows.names)
     return windows
@@ -358,20 +362,22 @@ def scratch_dir(cache_dir: str | Path | None) -> Iterator[Path]:
 
 def describe_traverse(spec: SourceSpec, encoder: FrameEncoder, method: Method, seq_len: int,
                       batch_size: int, scratch: Path, cache_dir: str | Path | None = None,
-                      keep_thumbs: bool = False,
-                      fit: bool = False) -> TraverseWindows | TraverseFeatures:
+                      keep_thumbs: bool = False, fit: bool = False,
+                      spill: bool = False) -> TraverseWindows | TraverseFeatures:
     """
     Return what an evaluation or a map needs of one traverse for ``method``.
 
     A matcher gets the per-frame features cached on disk (it ranks whole traverses); a
     descriptor method its streamed windows. ``fit`` (the map traverse) first fits a method
     that needs the whole map (VLAD's k-means) on the cached features, then describes them.
-    Whole-traverse data goes to ``cache_dir`` when given, else to ``scratch``.
+    Whole-traverse data goes to ``cache_dir`` when given, else to ``scratch``; ``spill``
+    keeps the window descriptors in a file in ``scratch`` too (memory-mapped: map building).
     """
     if not method.has_descriptor:
         return traverse_features(spec, encoder, batch_size, cache_dir or scratch)
     if fit and method.whole_traverse:
         feats = traverse_features(spec, encoder, batch_size, cache_dir or scratch)
         method.fit(feats)
-        return windows_of(feats, method, seq_len, keep_thumbs)
-    return traverse_windows(spec, encoder, method, seq_len, batch_size, cache_dir, keep_thumbs)
+        return windows_of(feats, method, seq_len, keep_thumbs, scratch if spill else None)
+    return traverse_windows(spec, encoder, method, seq_len, batch_size, cache_dir, keep_thumbs,
+                            spill_dir=scratch if spill else None)
