@@ -148,7 +148,8 @@ def test_version_1_maps_still_load_unverified(tmp_path, caplog):
     assert 'carries no checksum' in caplog.text
     old.save(tmp_path / 'new.pt')
     meta, tensors = load_artefact(tmp_path / 'new.pt', 'map', MAP_FORMAT_VERSION)
-    assert meta['checksum'] == tensors_checksum(tensors) and meta['format_version'] == MAP_FORMAT_VERSION == 3
+    assert meta['checksum'] == tensors_checksum(tensors)
+    assert meta['format_version'] == MAP_FORMAT_VERSION == 3
 
 
 def test_every_save_gets_a_new_id(tmp_path):

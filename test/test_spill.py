@@ -36,8 +36,7 @@ def test_disk_rows_round_trip_and_passes_give_the_same_values(tmp_path: Path):
     assert DiskRows(tmp_path / 'empty.f32').array().shape == (0, 0)
 
 
-def test_a_map_of_spilled_descriptors_saves_in_chunks_and_loads_equal(tmp_path: Path,
-                                                                       monkeypatch):
+def test_a_map_of_spilled_descriptors_saves_in_chunks_and_loads_equal(tmp_path, monkeypatch):
     monkeypatch.setattr(spill, 'CHUNK_BYTES', 10 * 24 * 4)  # ten rows per chunk
     x = rows()
     spool = DiskRows(tmp_path / 'w.f32')

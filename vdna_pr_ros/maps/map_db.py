@@ -19,9 +19,9 @@ File format (one file, written atomically by :func:`vdna_pr_ros.artefacts.save_a
     ``descriptors.00000``, ``descriptors.00001``, ... float32 (rows, dim): the descriptors in
     consecutive row chunks of at most 64 MB (``meta['descriptor_chunks']`` of them), so a map
     larger than memory is written and read a chunk at a time (version 2 files hold one
-    ``descriptors`` tensor (n, dim) instead, and still load); ``stamps_ns`` int64 (n, seq_len), the window's frame
-    stamps in nanoseconds; ``frame_indices`` int64 (n, seq_len), each frame's index within
-    its source (-1 when unknown); ``poses`` float64 (n, 7), ``x y z qx qy qz qw`` (metres in
+    ``descriptors`` tensor (n, dim) instead, and still load); ``stamps_ns`` int64
+    (n, seq_len), the window's frame stamps in nanoseconds; ``frame_indices`` int64
+    (n, seq_len), each frame's index within its source (-1 when unknown); ``poses`` float64 (n, 7), ``x y z qx qy qz qw`` (metres in
     the map frame, quaternion in ROS order), a row of NaN when the pose is unknown;
     ``source_ids`` and ``topic_ids`` int32 (n,).
 
@@ -683,7 +683,7 @@ def _verify_checksum(path: str | Path, meta: dict, tensors: dict) -> None:
 
 
 def _tensor(arr: np.ndarray) -> torch.Tensor:
-    """A tensor sharing ``arr``'s memory (read-only spilled descriptors included)."""
+    """Return a tensor sharing ``arr``'s memory (read-only spilled descriptors included)."""
     with warnings.catch_warnings():
         # torch warns that writing through a read-only array is undefined; nothing writes
         warnings.filterwarnings('ignore', 'The given NumPy array is not writable')
@@ -691,7 +691,7 @@ def _tensor(arr: np.ndarray) -> torch.Tensor:
 
 
 def _descriptor_rows(meta: dict, tensors: dict, n: int, dim: int) -> np.ndarray:
-    """The (n, dim) descriptors of a payload: one tensor (version <= 2) or row chunks."""
+    """Return the (n, dim) descriptors of a payload: one tensor (version <= 2) or row chunks."""
     chunks = meta.get('descriptor_chunks')
     if chunks is None:
         return tensors['descriptors'].numpy()

@@ -52,7 +52,7 @@ class DiskRows:
 
 
 def _mapping(arr: np.ndarray) -> tuple[mmap.mmap, int] | None:
-    """The mmap under ``arr`` (a memmap or a view of one) and ``arr``'s offset in it."""
+    """Return the mmap under ``arr`` (a memmap or a view of one) and ``arr``'s offset in it."""
     base = arr
     while base is not None and not isinstance(getattr(base, '_mmap', None), mmap.mmap):
         base = getattr(base, 'base', None)
@@ -68,7 +68,7 @@ def _address(mapped: mmap.mmap) -> int:
 
 
 def release_pages(arr: np.ndarray, start_row: int = 0, stop_row: int | None = None) -> None:
-    """Drop rows ``start_row:stop_row`` of a memory-mapped ``arr`` from this process (no-op else)."""
+    """Drop rows ``start_row:stop_row`` of a memory-mapped ``arr`` from memory (else no-op)."""
     found = _mapping(arr)
     if found is None or arr.ndim == 0 or not arr.size:
         return
