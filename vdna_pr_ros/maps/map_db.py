@@ -21,9 +21,9 @@ File format (one file, written atomically by :func:`vdna_pr_ros.artefacts.save_a
     larger than memory is written and read a chunk at a time (version 2 files hold one
     ``descriptors`` tensor (n, dim) instead, and still load); ``stamps_ns`` int64
     (n, seq_len), the window's frame stamps in nanoseconds; ``frame_indices`` int64
-    (n, seq_len), each frame's index within its source (-1 when unknown); ``poses`` float64 (n, 7), ``x y z qx qy qz qw`` (metres in
-    the map frame, quaternion in ROS order), a row of NaN when the pose is unknown;
-    ``source_ids`` and ``topic_ids`` int32 (n,).
+    (n, seq_len), each frame's index within its source (-1 when unknown); ``poses`` float64
+    (n, 7), ``x y z qx qy qz qw`` (metres in the map frame, quaternion in ROS order), a row of
+    NaN when the pose is unknown; ``source_ids`` and ``topic_ids`` int32 (n,).
 
 Optional, additive (older files have none, and load as before):
 
