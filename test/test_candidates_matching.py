@@ -65,6 +65,9 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
         doc['header']['stamp_ns'] = 1000 + q
         doc['candidates'][0]['entry'] = entry
         doc['acceptance']['ratio'] = ratio
+        # verification on: the confident wrong window fails it, one correct one is verified
+        doc['verification']['enabled'] = True
+        doc['verification']['verified'] = q == 0
         docs.append(doc)
     client = SimpleNamespace(docs=docs, invalid=[], diagnostics=[])
     frame_of = {1000 + q: q for q in range(4)}
@@ -73,3 +76,6 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
     assert summary['recall_at_100_precision'] == 0.5  # ratios 0.2, 0.3 before the wrong 0.5
     assert summary['accepted_fraction'] == 0.75
     assert 'recall at 100 % precision 50.0' in replay.format_summary(summary)
+    assert summary['verified_accepted'] == 1 and summary['verified_precision'] == 1.0
+    assert 'accepted and verified (loop closures to use) 1, 100.0 %' in \
+        replay.format_summary(summary)

@@ -406,6 +406,12 @@ def summarise(client: LiveClient, frame_of: dict[int, int], map_frames: np.ndarr
     accepted = [bool(c) for b, c in zip(best, correct) if b['accepted']]
     out['accepted'] = len(accepted)
     out['accepted_precision'] = float(np.mean(accepted)) if accepted else None
+    if any(scored[i]['verification']['enabled'] for i in rows):
+        # what a SLAM back-end adds: accepted and geometrically verified (the document's rule)
+        trusted = [bool(c) for i, b, c in zip(rows, best, correct)
+                   if b['accepted'] and scored[i]['verification']['verified']]
+        out['verified_accepted'] = len(trusted)
+        out['verified_precision'] = float(np.mean(trusted)) if trusted else None
     ok = np.zeros(len(scored), bool)
     ok[rows] = np.asarray(correct, bool)
     out.update(_precision(scored, ok & gt.has_positive, gt.has_positive))
@@ -439,6 +445,12 @@ def format_summary(summary: dict) -> str:
         prec = summary['accepted_precision']
         lines.append(f'accepted {summary["accepted"]} best matches'
                      + (f', {100 * prec:.1f} % of them correct' if prec is not None else ''))
+        if 'verified_accepted' in summary:
+            vprec = summary['verified_precision']
+            lines.append(f'accepted and verified (loop closures to use) '
+                         f'{summary["verified_accepted"]}'
+                         + (f', {100 * vprec:.1f} % of them correct' if vprec is not None
+                            else ''))
         if 'recall_at_100_precision' in summary:
             lines.append(f'accepted {100 * summary["accepted_fraction"]:.1f} % of the windows '
                          f'(recall {100 * summary["accepted_recall"]:.1f}); recall at 100 % '
