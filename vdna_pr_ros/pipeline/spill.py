@@ -67,6 +67,14 @@ def _address(mapped: mmap.mmap) -> int:
     return np.frombuffer(mapped, np.uint8, count=1).ctypes.data
 
 
+def _drop(mapped: mmap.mmap, lo: int, hi: int) -> None:
+    """Drop bytes ``[lo, hi)`` of a mapping from this process (page-aligned, clipped)."""
+    lo -= lo % mmap.PAGESIZE
+    hi = min(hi, len(mapped))
+    if hi > lo:
+        mapped.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+
+
 def release_pages(arr: np.ndarray, start_row: int = 0, stop_row: int | None = None) -> None:
     """Drop rows ``start_row:stop_row`` of a memory-mapped ``arr`` from memory (else no-op)."""
     found = _mapping(arr)
@@ -75,17 +83,18 @@ def release_pages(arr: np.ndarray, start_row: int = 0, stop_row: int | None = No
     mapped, offset = found
     row = arr.strides[0]
     stop_row = arr.shape[0] if stop_row is None else min(stop_row, arr.shape[0])
-    lo, hi = offset + start_row * row, offset + stop_row * row
-    lo -= lo % mmap.PAGESIZE
-    if hi > lo:
-        mapped.madvise(mmap.MADV_DONTNEED, lo, min(hi, len(mapped)) - lo)
+    _drop(mapped, offset + start_row * row, offset + stop_row * row)
+
+
+def _step(arr: np.ndarray, chunk_bytes: int | None) -> int:
+    """Rows per chunk of about ``chunk_bytes`` (default :data:`CHUNK_BYTES`)."""
+    return max(1, (chunk_bytes or CHUNK_BYTES) // max(1, arr.strides[0] if arr.ndim else 1))
 
 
 def row_chunks(arr: np.ndarray, chunk_bytes: int | None = None,
                rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
     """Yield ``(start, rows)`` chunks (``rows`` each, else ~``chunk_bytes``); mapped ones drop."""
-    size = chunk_bytes or CHUNK_BYTES
-    step = rows or max(1, size // max(1, arr.strides[0] if arr.ndim else 1))
+    step = rows or _step(arr, chunk_bytes)
     for start in range(0, arr.shape[0], step):
         yield start, arr[start:start + step]
         release_pages(arr, start, start + step)
@@ -93,7 +102,7 @@ def row_chunks(arr: np.ndarray, chunk_bytes: int | None = None,
 
 def chunked_rows(arr: np.ndarray, chunk_bytes: int | None = None) -> list[np.ndarray]:
     """``arr`` as consecutive row views of at most ``chunk_bytes`` each (for a map file)."""
-    step = max(1, (chunk_bytes or CHUNK_BYTES) // max(1, arr.strides[0]))
+    step = _step(arr, chunk_bytes)
     return [arr[i:i + step] for i in range(0, arr.shape[0], step)] or [arr]
 
 
@@ -117,11 +126,7 @@ class MappedPages:
         """Drop the pages of ``[addr, addr + nbytes)`` if they belong to one of the maps."""
         for mapped, base in self._maps:
             if base <= addr < base + len(mapped):
-                lo = addr - base
-                lo -= lo % mmap.PAGESIZE
-                hi = min(addr - base + nbytes, len(mapped))
-                if hi > lo:
-                    mapped.madvise(mmap.MADV_DONTNEED, lo, hi - lo)
+                _drop(mapped, addr - base, addr - base + nbytes)
                 return
 
     def release_array(self, arr: np.ndarray) -> None:
