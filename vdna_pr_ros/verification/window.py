@@ -71,10 +71,6 @@ class QueryFrames:
         """Return the number of frames."""
         return len(self.frames)
 
-    def key(self, k: int) -> int:
-        """Return the stamp (or frame index) of the frame ``k`` frames before the newest."""
-        return int(self.frames[k][0])
-
     def features(self, k: int) -> LocalFeatures:
         """Return the features of the frame ``k`` before the newest (extracted once)."""
         key, item = self.frames[k]
