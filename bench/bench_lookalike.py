@@ -10,8 +10,14 @@ pair may pass. The same is reported for Gardens Point day_left frames against th
 (the same route): pairs near the query's own place should verify, and pairs more than
 ``--far`` frames away are look-alikes of the same campus that should not.
 
+The last row tests whole wrong hypotheses the way the node verifies them: every day_left
+query window (L = 5) with a full sequence behind it (D = 25) is given candidates more than
+``--far`` frames from its place (offsets ``--offsets``, each at the slowest, unit and fastest
+matching speed), and each candidate's every claimed frame pair (up to D + L - 1 = 29) is
+tried as the default ``verify`` settings do. No hypothesis may verify.
+
 Usage: python bench/bench_lookalike.py [--shared ../shared] [--queries 20] [--upscale 10]
-       [--out bench/results/lookalike.md]
+       [--offsets 12 25 50 100] [--out bench/results/lookalike.md]
 """
 
 from __future__ import annotations
@@ -27,9 +33,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from vdna_pr_ros.config import VerifyConfig  # noqa: E402
+from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
-from vdna_pr_ros.verification import status_counts, Verifier  # noqa: E402
+from vdna_pr_ros.verification import (  # noqa: E402
+    path_frames, QueryFrames, status_counts, Verifier)
+
+SEQ_LEN = 5
 
 
 def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
@@ -51,6 +60,29 @@ def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
     return counts, len(queries) * len(maps), best, most
 
 
+def wrong_hypotheses(verifier: Verifier, queries: list, maps: dict, offsets: list[int],
+                     depth: int) -> tuple[int, int, int]:
+    """Verify far-away candidates of every full-sequence query window: (tried, verified, pairs)."""
+    cfg = MatchingConfig()
+    speeds = sorted({cfg.speed_min, 1.0, cfg.speed_max})
+    span = depth + SEQ_LEN - 1
+    tried = verified = 0
+    for newest in range(span - 1, len(queries)):
+        query = QueryFrames.from_features([(newest - k, queries[newest - k])
+                                           for k in range(span)])
+        for offset in offsets:
+            for speed in speeds:
+                entry = newest + offset
+                if not span <= entry < len(maps):
+                    continue
+                pairs = [(w - j, maps.get(w - j)) for w, j in
+                         path_frames(entry, speed, SEQ_LEN, depth)]
+                result = verifier.verify(query, [entry], lambda *_: pairs, budget_ms=0)[0]
+                tried += 1
+                verified += int(result.verified)
+    return tried, verified, len(verifier.memo)
+
+
 def main() -> int:
     """Run the look-alike test and write a Markdown table."""
     p = argparse.ArgumentParser(description=__doc__.split('\n')[1])
@@ -58,6 +90,7 @@ def main() -> int:
     p.add_argument('--queries', type=int, default=20)
     p.add_argument('--upscale', type=int, default=10)
     p.add_argument('--far', type=int, default=10)
+    p.add_argument('--offsets', type=int, nargs='+', default=[12, 25, 50, 100])
     p.add_argument('--out', default='')
     args = p.parse_args()
     shared = Path(args.shared) / 'data'
@@ -84,6 +117,15 @@ def main() -> int:
         counts, pairs, best, most = run(verifier, queries, maps, where, args.far)
         rows.append(f'| {label} | {len(queries)} | {pairs} | {counts.get("verified", 0)} | '
                     f'{most} | {best} | {counts} |')
+    day_left = [verifier.extractor.extract(read_image_file(gp / 'day_left' / f'Image{i:03d}.jpg'))
+                for i in range(200)]
+    offsets = sorted({o * sign for o in args.offsets if o > args.far for sign in (-1, 1)})
+    depth = MatchingConfig().sequence_length
+    tried, wrong, pairs = wrong_hypotheses(verifier, day_left, maps, offsets, depth)
+    rows.append(f'| Gardens Point day_left windows, wrong hypotheses: candidates {offsets} '
+                f'frames away, speeds 0.8 / 1 / 1.25, every claimed pair (D = {depth}, L = '
+                f'{SEQ_LEN}) | {tried} hypotheses | {pairs} distinct | {wrong} verified '
+                'hypotheses | | | |')
     load = ' / '.join(f'{v:.2f}' for v in os.getloadavg())
     table = ('| queries vs the 200 Gardens Point day_right frames | queries | pairs | '
              'verified pairs | most matches | most inliers | statuses |\n'

@@ -5,10 +5,13 @@ With the shared Gardens Point folders: the day_left frames are queries, the day_
 the map (one entry per frame, windows of L = 5); each query window is verified against the five
 map entries around its own place (the candidates a correct ranking would give, i.e. the
 hardest, most-matching case), as :class:`vdna_pr_ros.verification.Verifier` does in the node.
-Two rows from one run: ``newest`` pairs only (``verify.window_pairs`` 1) and the default
-``window`` pairs (up to L aligned pairs per candidate, stopping at the first verified).
-Reported per query: feature extraction of one frame (the node describes each frame once),
-verification of the 5 candidates (matching + RANSAC) in wall and CPU time, p50/p95, and the
+Rows from one run, all with a full sequence behind each query (D = 25, speed 1): ``newest``
+pairs only (``verify.window_pairs`` 1), the ``window``'s L pairs (5), and the default
+``sequence``, every claimed pair (up to D + L - 1 = 29), stopping at the first verified. These
+three are ``cold``: each query is verified with an empty pair memo (a candidate seen for the
+first time, the costliest case). The ``sequence, streamed`` row verifies every consecutive
+window in stream order with the memo kept, as the node does. Reported per query: feature
+extraction of one frame (the node describes each frame once), verification of the 5 candidates (matching + RANSAC) in wall and CPU time, p50/p95, and the
 candidates verified, with the machine's load average. Images are detected at
 ``verify.max_side`` (640 px).
 
@@ -29,9 +32,13 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from vdna_pr_ros.config import VerifyConfig  # noqa: E402
+from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
-from vdna_pr_ros.verification import QueryFrames, Verifier  # noqa: E402
+from vdna_pr_ros.verification import path_frames, QueryFrames, Verifier  # noqa: E402
+
+SEQ_LEN = 5
+DEPTH = MatchingConfig().sequence_length
+SPAN = DEPTH + SEQ_LEN - 1
 
 
 def main() -> int:
@@ -54,13 +61,16 @@ def main() -> int:
         extract_ms.append((time.perf_counter() - t0) * 1e3)
     map_f = {j: extractor.extract(read_image_file(gp / 'day_right' / f'Image{j:03d}.jpg'))
              for j in frames}
-    step = max(1, (198 - 6) // args.queries)
-    ids = list(range(6, 198, step))[:args.queries]
+    step = max(1, (198 - SPAN) // args.queries)
+    ids = list(range(SPAN, 198, step))[:args.queries]
     rows = []
-    for mode, pairs in (('newest', 1), ('window', 0)):
+    for mode, pairs, stream in (('newest, cold', 1, False), ('window, cold', SEQ_LEN, False),
+                                ('sequence, cold', 0, False),
+                                ('sequence, streamed', 0, True)):
         verifier = Verifier(VerifyConfig(features=args.kind, max_features=args.features,
                                          window_pairs=pairs))
-        rows.append(run(mode, verifier, ids, query_f, map_f, extract_ms, args))
+        queries = list(range(SPAN, 198)) if stream else ids
+        rows.append(run(mode, verifier, queries, query_f, map_f, extract_ms, args, stream))
     table = ('| pairs | features | max | keypoints/query | queries | extract ms p50 / p95 | '
              'verify top 5 ms p50 / p95 (wall) | verify top 5 CPU ms p50 / p95 | '
              'verified candidates | load average 1/5/15 min |\n'
@@ -73,16 +83,18 @@ def main() -> int:
 
 
 def run(mode: str, verifier: Verifier, ids: list[int], query_f: dict, map_f: dict,
-        extract_ms: list[float], args) -> str:
+        extract_ms: list[float], args, stream: bool) -> str:
     """Verify every query's five candidates around its place; return a table row."""
     def pairs_of(entry: int, n: int) -> list:
-        return [(entry - k, map_f.get(entry - k)) for k in range(n)]
+        return [(w - j, map_f.get(w - j)) for w, j in path_frames(entry, 1.0, SEQ_LEN, DEPTH, n)]
 
     def window(i: int) -> QueryFrames:
-        return QueryFrames.from_features([(i - k, query_f[i - k]) for k in range(5)])
+        return QueryFrames.from_features([(i - k, query_f[i - k]) for k in range(SPAN)])
     verifier.verify(window(ids[0]), [ids[0]], pairs_of, budget_ms=0)  # compile the kernel
     verify_ms, cpu_ms, verified = [], [], 0
     for i in ids:
+        if not stream:
+            verifier.memo.clear()
         t1, c1 = time.perf_counter(), time.process_time()
         results = verifier.verify(window(i), list(range(i - 2, i + 3)), pairs_of, budget_ms=0)
         verify_ms.append((time.perf_counter() - t1) * 1e3)

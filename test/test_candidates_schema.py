@@ -1,4 +1,4 @@
-"""The ~/candidates JSON, version 3: verification fields, re-ranked order, rejections."""
+"""The ~/candidates JSON, version 4: verification fields, re-ranked order, rejections."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def test_verified_candidate_with_pose_round_trips():
     pose = PairResult(VERIFIED, 50, 40, (0.0, 0.1, 0.0, 0.995), (1.0, 0.0, 0.0), 'essential')
     doc = document([pose, PairResult(REJECTED, 12)], reranked=False)
     parsed = cand.parse(cand.dumps(doc))
-    assert parsed['schema_version'] == 3 and parsed['verification']['verified']
+    assert parsed['schema_version'] == 4 and parsed['verification']['verified']
     first = parsed['candidates'][0]['verification']
     assert first['inliers'] == 40 and first['inlier_ratio'] == 0.8
     assert first['relative_pose']['scale'] == 'unknown'
@@ -65,5 +65,20 @@ def test_bad_verification_fields_are_named():
         cand.validate(doc)
     old = json.loads(cand.dumps(document([None, None], False)))
     old['schema_version'] = 1
-    with pytest.raises(ValueError, match='understands version 3'):
+    with pytest.raises(ValueError, match='understands version 4'):
         cand.validate(old)
+
+
+def test_verified_pair_names_its_query_frame():
+    pair = PairResult(VERIFIED, 30, 25, frame_offset=7, map_entry=3, query_key=T - 7)
+    doc = cand.parse(cand.dumps(document([pair, None], False)))
+    first = doc['candidates'][0]['verification']
+    assert (first['frame_offset'], first['map_entry'], first['query_stamp_ns']) == (7, 3, T - 7)
+    assert doc['candidates'][1]['verification']['query_stamp_ns'] is None
+    bad = json.loads(cand.dumps(document([pair, None], False)))
+    bad['candidates'][0]['verification']['query_stamp_ns'] = 'yesterday'
+    with pytest.raises(ValueError, match=r'verification\.query_stamp_ns'):
+        cand.validate(bad)
+    del bad['candidates'][0]['verification']['query_stamp_ns']
+    with pytest.raises(ValueError, match='missing key'):
+        cand.validate(bad)

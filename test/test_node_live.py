@@ -8,7 +8,9 @@ checked against the JSON schema and scored with the same ground truth (+-2 frame
 offline evaluation of the same data (verification off). The map carries ORB features
 (vdna-pr-map's default): a second run plays every other frame at 2 Hz with the node's default
 verify settings and checks the verified candidates against the ground truth (within 6 frames:
-the GP walks overlap geometrically beyond the +-2 frames of the place ground truth).
+the GP walks overlap geometrically beyond the +-2 frames of the place ground truth); a third
+plays every frame with every default (sequence matching on), where a candidate can be verified
+by a frame of its sequence's earlier windows.
 """
 
 from __future__ import annotations
@@ -141,3 +143,36 @@ def check_verified(docs: list[dict], frame_of: dict, map_frames) -> None:
             if check['verified']:
                 assert check['frame_offset'] < d['window']['length']
                 assert check['map_entry'] == c['entry'] - check['frame_offset'], check
+
+
+def test_live_node_verifies_with_the_frames_of_the_sequence(tmp_path, monkeypatch, shared_map):
+    """Defaults on the bags: rank 1 verified in almost every window, some by earlier windows."""
+    map_path, _, queries = shared_map
+    docs = play(tmp_path, monkeypatch, map_path, queries, queries.messages, RATE_HZ,
+                lockstep=4)
+    assert len(docs) >= 190, f'{len(docs)} windows for 196 possible'
+    db = MapDatabase.load(map_path)
+    frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    map_frames = db.frame_indices[:, -1]
+    timed = [d for d in docs if 'verify' in d['latency_ms']]
+    first = [d['candidates'][0]['verification'] for d in timed if d['candidates']]
+    verified = [v for v in first if v['verified']]
+    older = [v for v in verified if v['frame_offset'] >= 5]
+    print(f'rank 1 verified in {len(verified)} of {len(timed)} verified windows '
+          f'({len(docs)} published), {len(older)} by a frame before the window')
+    assert len(timed) >= 0.9 * len(docs)
+    assert len(verified) >= 0.9 * len(timed) and older
+    for d in timed:
+        newest = frame_of[d['header']['stamp_ns']]
+        for c in d['candidates']:
+            check = c['verification']
+            if not check['verified']:
+                continue
+            query_frame = frame_of[check['query_stamp_ns']]
+            # the pair's query frame is frame_offset frames back in the stream
+            assert query_frame == newest - check['frame_offset'], check
+            if check['frame_offset'] < d['window']['length']:
+                assert check['query_stamp_ns'] == \
+                    d['window']['stamps_ns'][-1 - check['frame_offset']]
+            # and the two frames of the pair show one place
+            assert abs(int(map_frames[check['map_entry']]) - query_frame) <= 6, check

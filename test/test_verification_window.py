@@ -1,4 +1,4 @@
-"""Verification over the aligned frame pairs of two windows, and the node's scoring rule."""
+"""Verification over the frame pairs a candidate claims, the pair memo, the node's rule."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.verified import verified_scores
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.verification import (
-    FeatureCache, FeatureExtractor, MapFrames, NOT_AVAILABLE, QueryFrames, REJECTED, VERIFIED,
-    Verifier)
+    claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames, NOT_AVAILABLE,
+    path_frames, query_claim_frames, QueryFrames, REJECTED, VERIFIED, Verifier)
 
 
 class CountingExtractor(FeatureExtractor):
@@ -114,3 +114,74 @@ def test_scores_follow_the_nodes_rule_rank_one_accepted_and_verified():
     assert checked['recall_at_100_precision'] == 2 / 4  # queries 0 and 2 of 4 with a positive
     assert scores['verified_queries'] == 2 and scores['verified_in_top_k'] == 3
     assert scores['verified_by_frame_offset'] == {'0': 1, '1': 0, '2': 1}
+
+
+def test_a_sequence_claims_the_frames_of_its_earlier_windows():
+    # depth 1: the window's own frames; depth D: D + L - 1 frames, each paired by the most
+    # recent window holding it
+    assert claimed_frames(3, 1) == [(0, 0), (0, 1), (0, 2)]
+    assert claimed_frames(3, 4) == [(0, 0), (0, 1), (0, 2), (1, 2), (2, 2), (3, 2)]
+    assert claimed_frames(3, 4, n=2) == [(0, 0), (0, 1)]
+    # the map windows along the path, rounded as the sequence matcher rounds them
+    assert path_frames(10, 1.0, 3, 4) == [(10, 0), (10, 1), (10, 2), (9, 2), (8, 2), (7, 2)]
+    assert path_frames(10, 0.5, 3, 4) == [(10, 0), (10, 1), (10, 2), (10, 2), (9, 2), (8, 2)]
+    assert path_frames(1, 1.0, 3, 4) == [(1, 0), (1, 1), (1, 2), (0, 2)]  # the map's start
+    # on frame-number arrays (offline evaluation): windows of one stream, oldest first
+    windows = np.arange(8)[:, None] + np.arange(3)[None, :]  # window i = frames i .. i + 2
+    assert query_claim_frames(windows, 5, 4) == [7, 6, 5, 4, 3, 2]
+    assert query_claim_frames(windows, 1, 4) == [3, 2, 1, 0]  # depth capped by the stream
+    # windows 6, rint(4.75) = 5, rint(3.5) = 4 (half to even, as np.rint), rint(2.25) = 2
+    assert map_claim_frames(windows, 6, 1.25, 4) == [8, 7, 6, 5, 4, 2]
+
+
+def test_map_frames_follow_a_candidates_path():
+    seq_len, n = 3, 12
+    db = MapDatabase(4, seq_len)
+    stamps = np.arange(n)[:, None] + np.arange(-seq_len + 1, 1)[None, :] + 100
+    db.extend(np.zeros((n, 4), np.float32), stamps, source='a')
+    frames = MapFrames(db)
+    held = [e for e, _ in frames.pairs(10, 100, speed=1.0, depth=4)]
+    assert held == [10, 9, 8, 7, 6, 5]
+    # half speed: each map window is held by two query windows, then its older frames
+    held = [e for e, _ in frames.pairs(10, 100, speed=0.5, depth=4)]
+    assert held == [10, 9, 8, 8, 7, 6]
+    assert [e for e, _ in frames.pairs(10, 2, speed=1.0, depth=4)] == [10, 9]
+
+
+def test_an_earlier_window_of_the_sequence_verifies_when_the_window_cannot():
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    blank = np.full_like(texture(1), 128)
+    scene, seen = scene_pair(21)
+    # five query frames: the window (L = 3) sees nothing, the frame 4 before the newest does
+    query = QueryFrames(ex, [(50 - k, blank) for k in range(4)] + [(46, scene)])
+    pairs = [(20 - k, ex.extract(blank)) for k in range(4)] + [(16, ex.extract(seen))]
+    (found,) = verifier.verify(query, [20], lambda entry, n: pairs[:n], budget_ms=0)
+    assert found.status == VERIFIED and found.frame_offset == 4 and found.map_entry == 16
+    assert found.to_dict()['query_stamp_ns'] == 46
+    (window,) = Verifier(VerifyConfig(window_pairs=3)).verify(
+        query, [20], lambda entry, n: pairs[:n], budget_ms=0)
+    assert window.status != VERIFIED
+
+
+def test_pair_outcomes_are_remembered_but_not_missing_features():
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    scene, seen = scene_pair(31)
+    query = QueryFrames(ex, [(7, scene)])
+    (missing,) = verifier.verify(query, [3], lambda entry, n: [(3, None)], budget_ms=0)
+    assert missing.status == NOT_AVAILABLE and len(verifier.memo) == 0
+    stored = [(3, ex.extract(seen))]  # the entry's features arrive later (online maps)
+    (first,) = verifier.verify(query, [3], lambda entry, n: stored, budget_ms=0)
+    assert first.status == VERIFIED and len(verifier.memo) == 1
+    # asked again (the next window claims the same pair): the outcome, not a new RANSAC
+    CountingExtractor.calls = 0
+    again = QueryFrames(CountingExtractor(), [(7, scene)])
+    (second,) = verifier.verify(again, [3], lambda entry, n: stored, budget_ms=0)
+    assert (second.status, second.inliers, second.matches) == \
+        (first.status, first.inliers, first.matches)
+    assert CountingExtractor.calls == 0  # the query frame was not even described
+    # frames without a key (newest-only callers) are never remembered
+    verifier.memo.clear()
+    verifier.verify_newest(ex.extract(scene), [3], lambda entry: stored[0][1], budget_ms=0)
+    assert len(verifier.memo) == 0

@@ -327,10 +327,11 @@ class VerifyConfig:
     min_inliers: int = 20
     #: Candidates verified per query, best descriptor distance first.
     top_k: int = 5
-    #: Aligned frame pairs tried per candidate, newest first: the query frame k before its
-    #: newest against the map frame k before the entry's newest (the window hypothesis says
-    #: they show one place); verified when one pair is. 0 = the whole window (L), 1 = the
-    #: newest frames only.
+    #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
+    #: window claims that the query frame k before its newest shows the map frame k before
+    #: the entry's, the sequence that each earlier query window showed the map window on the
+    #: candidate's matched path (verification.window). 0 = every claimed pair (up to
+    #: matching.sequence_length + L - 1), L = the window's own, 1 = the newest frames only.
     window_pairs: int = 0
     #: Milliseconds of verification per query; candidates left when it is spent are skipped.
     budget_ms: float = 100.0

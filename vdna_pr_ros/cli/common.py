@@ -79,8 +79,10 @@ def add_verify_options(parser: argparse.ArgumentParser) -> None:
                        help='RANSAC inliers for a verified candidate (20)')
     group.add_argument('--verify-top-k', type=int, help='candidates verified per query (5)')
     group.add_argument('--window-pairs', type=int,
-                       help='aligned frame pairs tried per candidate, newest first (0 = the '
-                       'whole window, 1 = newest frames only; default 0)')
+                       help='claimed frame pairs tried per candidate, newest first (0 = all: '
+                       'the window and, with sequence matching, the earlier windows along the '
+                       "candidate's path; L = the window's own; 1 = newest frames only; "
+                       'default 0)')
     group.add_argument('--intrinsics', help='fx,fy,cx,cy of the source images in pixels: '
                        'relative poses from the essential matrix')
 

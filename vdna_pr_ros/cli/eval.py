@@ -19,7 +19,8 @@ from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, w
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
 from vdna_pr_ros.evaluation.precision import recall_at_precision
-from vdna_pr_ros.evaluation.verified import evaluate_verification, format_verified
+from vdna_pr_ros.evaluation.verified import (evaluate_verification, format_verified,
+                                             sequence_paths)
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
@@ -31,7 +32,8 @@ from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
                                            method_meta, require_window, scratch_dir,
                                            traverse_windows)
-from vdna_pr_ros.verification import FeatureExtractor, MapFrames, QueryFrames, Verifier
+from vdna_pr_ros.verification import (
+    FeatureExtractor, map_claim_frames, MapFrames, query_claim_frames, QueryFrames, Verifier)
 from vdna_pr_ros.verification.offline import frames_features
 
 
@@ -197,24 +199,32 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
     return _report(args, results, None, gt)
 
 
-def _pairs_wanted(cfg, windows: np.ndarray) -> int:
-    return min(cfg.verify.window_pairs or windows.shape[1], windows.shape[1])
+def _pairs_wanted(cfg) -> int | None:
+    """At most this many claimed pairs per candidate (None: all of them)."""
+    return cfg.verify.window_pairs or None
 
 
 def _source_pairs(frames, cfg, map_windows: np.ndarray, results: dict):
-    """``pairs_of(window, n)`` over a map source: features of the ranked windows' frames."""
+    """``pairs_of(window, n, speed, depth)`` over a map source: the claimed frames' features."""
     top = np.asarray(results['per_query']['top_k_indices'])[:, :cfg.verify.top_k]
-    n_pairs = _pairs_wanted(cfg, map_windows)
-    ranked = np.unique(top[top >= 0])
-    wanted = map_windows[ranked][:, -n_pairs:]
+    speeds, depth = sequence_paths(results)
+    speeds = np.ones(top.shape) if speeds is None else speeds[:, :top.shape[1]]
+    depth = np.ones(len(top), np.int64) if depth is None else depth
+    wanted = set()
+    for q, row in enumerate(top):
+        for entry, speed in zip(row, speeds[q]):
+            if entry >= 0:
+                wanted.update(map_claim_frames(map_windows, int(entry), float(speed),
+                                               int(depth[q]), _pairs_wanted(cfg)))
+    wanted.discard(-1)
     feats = frames_features(frames, FeatureExtractor.from_config(cfg.verify),
-                            wanted[wanted >= 0])
+                            np.array(sorted(wanted), np.int64))
     # the window whose newest frame a frame is (one window per frame: the map's entries)
     holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
 
-    def pairs_of(window: int, n: int) -> list:
-        newest_first = map_windows[window][::-1][:n]
-        return [(holder.get(int(f)), feats.get(int(f))) for f in newest_first]
+    def pairs_of(window: int, n: int, speed: float = 1.0, depth: int = 1) -> list:
+        claimed = map_claim_frames(map_windows, window, speed, depth, n)
+        return [(holder.get(f), feats.get(f)) for f in claimed]
     return pairs_of
 
 
@@ -223,14 +233,15 @@ def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs
     if cfg.verify.features == 'none':
         raise ConfigError('--verify needs local features: --local-features orb or sift')
     verifier = Verifier(cfg.verify)
-    n_pairs = _pairs_wanted(cfg, query_windows)
-    wanted = query_windows[:, -n_pairs:]
-    feats = frames_features(query_spec.open_frames(), verifier.extractor, wanted[wanted >= 0])
+    _, depth = sequence_paths(results)
+    depth = np.ones(len(query_windows), np.int64) if depth is None else depth
+    claims = [query_claim_frames(query_windows, q, int(depth[q]), _pairs_wanted(cfg))
+              for q in range(len(query_windows))]
+    wanted = np.array(sorted({f for frames in claims for f in frames if f >= 0}), np.int64)
+    feats = frames_features(query_spec.open_frames(), verifier.extractor, wanted)
 
     def query_of(q: int) -> QueryFrames:
-        newest_first = query_windows[q][::-1][:n_pairs]
-        return QueryFrames.from_features([(int(f), feats[int(f)]) for f in newest_first
-                                          if int(f) in feats])
+        return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])
     results['extra']['verification'] = evaluate_verification(
         verifier, results, gt, query_of, pairs_of, cfg.node.accept_distance)
 

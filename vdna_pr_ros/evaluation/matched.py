@@ -46,7 +46,8 @@ def precision_block(found: TraverseMatch, gt: GroundTruth, agree_k: int = 1) -> 
     block['per_query'] = {'score': score.tolist(), 'ratio': found.ratio.tolist(),
                           'accepted': found.accepted.tolist(),
                           'sequence_score': found.best_score.tolist(),
-                          'consistency': found.consistency.tolist()}
+                          'consistency': found.consistency.tolist(),
+                          'speeds': found.speeds.tolist(), 'depth': found.depth.tolist()}
     return block
 
 

@@ -29,8 +29,10 @@ Schema version 1 (:data:`SCHEMA_VERSION`); one JSON object per method and datase
   ``precision``, ``recall`` of the accepted best matches), ``recall_at_100_precision``,
   ``recall_at_99_precision`` and the score thresholds giving them
   (``threshold_at_100_precision``, ``threshold_at_99_precision``; null when unreachable);
-  ``per_query``: ``score``, ``accepted``, ``sequence_score``, ``consistency`` (lists, one
-  per query); see :mod:`.precision`.
+  ``per_query``: ``score``, ``accepted``, ``sequence_score``, ``consistency``, ``depth``
+  (lists, one per query: ``depth`` is how many windows the sequence scores aggregate) and
+  ``speeds`` (list of lists like ``top_k_indices``: each candidate's path speed ratio);
+  see :mod:`.precision`.
 - ``timing`` (object): str -> seconds (float), e.g. ``map_build_s``, ``query_s``,
   ``per_query_ms``.
 - ``extra`` (object): free-form additions (never needed to read the file).

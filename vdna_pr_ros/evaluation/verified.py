@@ -25,20 +25,35 @@ from vdna_pr_ros.verification import (
     Intrinsics, MapPairs, QueryFrames, status_counts, Verifier)
 
 
+#: ``pairs_of(entry, n, speed, depth)``: a candidate's claimed map frames (verification.window).
+ClaimedPairs = Callable[[int, int, float, int], MapPairs]
+
+
 def verify_ranking(verifier: Verifier, ranked: np.ndarray,
-                   query_of: Callable[[int], QueryFrames],
-                   pairs_of: Callable[[int, int], MapPairs],
+                   query_of: Callable[[int], QueryFrames], pairs_of: ClaimedPairs,
                    k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
-                   progress: bool = True) -> dict:
-    """Verify every query's first ``top_k`` candidates (no time budget: repeatable)."""
+                   progress: bool = True, speeds: np.ndarray | None = None,
+                   depth: np.ndarray | None = None) -> dict:
+    """
+    Verify every query's first ``top_k`` candidates (no time budget: repeatable).
+
+    ``speeds`` (Q, k) and ``depth`` (Q,) are the sequence matching's paths (default: speed 1,
+    depth 1, the window's own pairs); queries are verified in stream order, as the node does.
+    """
     top = min(verifier.cfg.top_k, ranked.shape[1])
+    speeds = np.ones(ranked.shape) if speeds is None else np.asarray(speeds, np.float64)
+    depth = np.ones(len(ranked), np.int64) if depth is None else np.asarray(depth, np.int64)
     inliers = np.zeros((len(ranked), top), np.int64)
     verified = np.zeros((len(ranked), top), bool)
     offsets = np.full((len(ranked), top), -1, np.int64)
     times = np.zeros(len(ranked))
     counts: dict[str, int] = {}
     for q in tqdm(range(len(ranked)), desc='verifying', disable=not progress, leave=False):
-        results = verifier.verify(query_of(q), ranked[q, :top], pairs_of, k_query, k_map,
+        speed_of = dict(zip(ranked[q, :top].tolist(), speeds[q, :top].tolist()))
+
+        def claimed(entry: int, n: int, q: int = q, speed_of: dict = speed_of) -> MapPairs:
+            return pairs_of(entry, n, speed_of.get(entry, 1.0), int(depth[q]))
+        results = verifier.verify(query_of(q), ranked[q, :top], claimed, k_query, k_map,
                                   budget_ms=0)
         inliers[q] = [r.inliers for r in results]
         verified[q] = [r.verified for r in results]
@@ -48,6 +63,14 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
             counts[status] = counts.get(status, 0) + n
     return {'inliers': inliers, 'verified': verified, 'frame_offset': offsets,
             'time_ms': times, 'statuses': counts}
+
+
+def sequence_paths(results: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Return the results' per-candidate path speeds (Q, k) and depths (Q,), or Nones."""
+    per = (results.get('precision') or {}).get('per_query') or {}
+    if 'speeds' not in per or 'depth' not in per:
+        return None, None
+    return np.asarray(per['speeds'], np.float64), np.asarray(per['depth'], np.int64)
 
 
 def _operating(retrieved: np.ndarray, ok: np.ndarray, n_pos: int) -> dict:
@@ -126,16 +149,16 @@ def format_verified(scores: dict) -> str:
 
 
 def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
-                          query_of: Callable[[int], QueryFrames],
-                          pairs_of: Callable[[int, int], MapPairs],
+                          query_of: Callable[[int], QueryFrames], pairs_of: ClaimedPairs,
                           accept_distance: float, progress: bool = True) -> dict:
     """Verify the ranking of an evaluation's ``results`` and score it both ways."""
     per_query = results['per_query']
     ranked = np.asarray(per_query['top_k_indices'], np.int64)
     distances = np.asarray(per_query['top_k_distances'], np.float64)
     distances = np.where(np.isfinite(distances), distances, np.inf)
+    speeds, depth = sequence_paths(results)
     verification = verify_ranking(verifier, ranked, query_of, pairs_of,
-                                  verifier.intrinsics, None, progress)
+                                  verifier.intrinsics, None, progress, speeds, depth)
     scores = verified_scores(ranked, distances, gt, verification, accept_distance,
                              verifier.cfg.min_inliers, results.get('precision'))
     scores['config'] = {k: getattr(verifier.cfg, k) for k in (

@@ -130,6 +130,10 @@ class TraverseMatch:
     scores: np.ndarray
     #: (Q, k) single-window distances in the normalised space (inf = none).
     distances: np.ndarray
+    #: (Q, k) speed ratio of each candidate's best path (1 = none).
+    speeds: np.ndarray
+    #: (Q,) query windows the sequence scores aggregate (D, fewer after a start or reset).
+    depth: np.ndarray
     #: (Q,) acceptance, best score, ratio and agreement of the best candidate.
     accepted: np.ndarray
     best_score: np.ndarray
@@ -168,8 +172,8 @@ def match_traverse(map_desc: np.ndarray, query_desc: np.ndarray, cfg: MatchingCo
 
     n = len(query_desc)
     out = TraverseMatch(np.full((n, k), -1, np.int64), np.full((n, k), np.inf),
-                        np.full((n, k), np.inf), np.zeros(n, bool), np.ones(n), np.ones(n),
-                        np.zeros(n, np.int64))
+                        np.full((n, k), np.inf), np.ones((n, k)), np.ones(n, np.int64),
+                        np.zeros(n, bool), np.ones(n), np.ones(n), np.zeros(n, np.int64))
     for i in range(n):  # stream order: the running statistics and the sequence are causal
         if resets is not None and resets[i]:
             stream.reset()
@@ -178,6 +182,7 @@ def match_traverse(map_desc: np.ndarray, query_desc: np.ndarray, cfg: MatchingCo
         out.indices[i, :m] = seq.entries[:m]
         out.scores[i, :m] = seq.scores[:m]
         out.distances[i, :m] = seq.distances[:m]
+        out.speeds[i, :m], out.depth[i] = seq.speeds[:m], seq.depth
         d = found.decision
         out.accepted[i], out.best_score[i] = d.accepted, d.score
         out.ratio[i], out.consistency[i] = d.ratio, d.consistency

@@ -13,6 +13,7 @@ was added to the map.
 
 from __future__ import annotations
 
+from collections import deque
 import dataclasses
 from dataclasses import dataclass, field
 import logging
@@ -40,8 +41,8 @@ from vdna_pr_ros.pipeline.streaming import StageTimer
 from vdna_pr_ros.pipeline.traverse import calibration_for, load_backbone
 from vdna_pr_ros.vdna.calibration import Calibration
 from vdna_pr_ros.verification import (
-    FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames, rerank,
-    Verifier)
+    claimed_frames, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames,
+    rerank, Verifier)
 
 LOG = logging.getLogger(__name__)
 #: Thumbnail size (width, height) kept per online entry for ~/match_image.
@@ -71,6 +72,9 @@ class Result:
     added_entry: int | None = None
     #: Whether the candidates were re-ranked by verification.
     reranked: bool = False
+    #: Stamps of the query frames the candidates claim, newest first: the window's and, with
+    #: sequence matching, those of the earlier windows of the sequence (verification.window).
+    claimed_stamps: list[int] = field(default_factory=list)
 
 
 def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
@@ -179,6 +183,9 @@ class LivePipeline:
         self.store = self._open_store(record, stored) if node.map_store else None
         self.verifier = self._make_verifier()
         self._map_frames: MapFrames | None = None
+        # the window stamps of the current sequence, newest first (its claimed query frames)
+        self._sequence_windows: deque[list[int]] = deque(
+            maxlen=max(1, cfg.matching.sequence_length))
         self.adding = node.online
         self._windows = 0
         self._last_added: int | None = None
@@ -238,6 +245,13 @@ class LivePipeline:
         """Empty the sliding window (the next L frames start a new sequence)."""
         self.describer.reset()
         self.matching.reset()
+        self._sequence_windows.clear()
+
+    def _claimed_stamps(self, depth: int) -> list[int]:
+        """Stamps of the claimed query frames of a sequence ``depth`` windows deep."""
+        history = self._sequence_windows
+        return [int(history[s][-1 - j]) for s, j in
+                claimed_frames(self.cfg.vdna.seq_len, min(max(depth, 1), len(history)))]
 
     # -- one frame --------------------------------------------------------------------------
     def process(self, rgb: np.ndarray, stamp_ns: int, pose: np.ndarray | None = None,
@@ -264,8 +278,11 @@ class LivePipeline:
         desc, _ = self.describer.push_encoded(frame, stamp_ns, timer)
         if sum(self.describer.window.resets.values()) != resets:
             self.matching.reset()  # a gap or stamps going backwards: a new sequence
+            self._sequence_windows.clear()
         if desc is None:
             return None
+        window_stamps = self.describer.window.stamps()
+        self._sequence_windows.appendleft(window_stamps)
         node = self.cfg.node
         query = desc.numpy()[None]
         searched = self.map.searchable(stamp_ns, int(node.exclude_recent_s * 1e9),
@@ -290,12 +307,12 @@ class LivePipeline:
             candidates = candidates + [{**c, 'sequence_score': 1.0, 'speed': 1.0}
                                        for c in stored][:node.top_k]
         timer.lap('search')
-        window_stamps = self.describer.window.stamps()
         self._last_added = None
         added = self._maybe_add(query, normalised, window_stamps, pose, rgb)
         timer.lap('add')
         return Result(int(stamp_ns), window_stamps, candidates, searched, added, timer.stages,
-                      decision, depth, self._accept(decision, candidates), self._last_added)
+                      decision, depth, self._accept(decision, candidates), self._last_added,
+                      claimed_stamps=self._claimed_stamps(depth))
 
     def _accept(self, decision: Decision | None, candidates: list[dict]) -> bool:
         """Return the matching decision, gated (when set) by the single-window distance."""
@@ -372,21 +389,24 @@ class LivePipeline:
                         '("not_available"); rebuild it with vdna-pr-map', self.map.path)
         return Verifier(verify)
 
-    def candidate_pairs(self, candidates: list[dict]) -> list[MapPairs]:
+    def candidate_pairs(self, result: Result) -> list[MapPairs]:
         """
-        Return each candidate's window frames to verify against (call under the map lock).
+        Return each candidate's claimed map frames to verify against (call under the map lock).
 
         Per candidate (the first ``verify.top_k``): ``(entry holding the frame, its stored
-        features)`` newest first; empty (``not_available``) for entries of a map store, which
-        are not in this map, or when the map stores no features.
+        features)`` newest first, along the candidate's path (its ``speed``, the sequence's
+        depth); empty (``not_available``) for entries of a map store, which are not in this
+        map, or when the map stores no features.
         """
+        candidates = result.candidates
         db = self.map.db
         if db is None or db.local_features is None:
             return [[] for _ in candidates[:self.cfg.verify.top_k]]
         if self._map_frames is None or self._map_frames.db is not db:
             self._map_frames = MapFrames(db)
-        pairs = self.cfg.verify.window_pairs or db.seq_len
-        return [self._map_frames.pairs(c['entry'], pairs)
+        pairs = self.cfg.verify.window_pairs or len(result.claimed_stamps) or db.seq_len
+        return [self._map_frames.pairs(c['entry'], pairs, float(c.get('speed', 1.0)),
+                                       max(1, result.depth))
                 if c['origin'] != 'store' and c['entry'] < len(db) else []
                 for c in candidates[:self.cfg.verify.top_k]]
 

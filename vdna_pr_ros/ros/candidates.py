@@ -2,11 +2,11 @@
 The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
 
 There is no standard ROS message for place-recognition candidates, so the node publishes one
-JSON object per processed window. Version 3 (``schema_version: 3``)::
+JSON object per processed window. Version 4 (``schema_version: 4``)::
 
     {
       "schema": "vdna_pr_ros/candidates",
-      "schema_version": 3,
+      "schema_version": 4,
       "header": {"stamp": {"sec": 1600000012, "nanosec": 250000000},
                  "stamp_ns": 1600000012250000000, "frame_id": "camera"},
       "window": {"length": 5, "stamps_ns": [...5 ints, oldest first...]},
@@ -32,7 +32,8 @@ JSON object per processed window. Version 3 (``schema_version: 3``)::
                                             "translation_direction": {"x": 0.97, "y": 0.02,
                                                                       "z": 0.24},
                                             "scale": "unknown"},
-                          "frame_offset": 0, "map_entry": 49}},
+                          "frame_offset": 0, "map_entry": 49,
+                          "query_stamp_ns": 1600000012250000000}},
         ...
       ],
       "verification": {"enabled": true, "features": "orb", "min_inliers": 20,
@@ -82,19 +83,24 @@ Field meanings:
   ``essential`` with them). ``relative_pose`` (null unless verified with intrinsics): a point
   ``X_q`` in the query camera frame is ``R X_q + t`` in the map entry's camera frame (OpenCV
   camera axes), ``rotation`` a quaternion, ``translation_direction`` the unit ``t``; its
-  length (``scale``) is unknown from two views. ``frame_offset`` (new in v3): which aligned
-  pair of the two windows this is, the query frame ``window.stamps_ns[-1 - frame_offset]``
-  against the map frame as many frames before the entry's newest (the verifier tries the
+  length (``scale``) is unknown from two views. ``frame_offset`` (new in v3): which of the
+  frame pairs the candidate claims this is: the query frame ``frame_offset`` frames before
+  the newest (``query_stamp_ns``, new in v4; inside the window while ``frame_offset`` < L,
+  else a frame of the sequence's earlier windows) against the map frame the candidate pairs
+  it with (the window's: as many frames before the entry's newest; the sequence's: on the
+  candidate's matched path, see ``vdna_pr_ros.verification.window``). The verifier tries the
   newest pair first, then older ones, and stops at the first verified; an unverified
-  candidate reports its best pair); ``map_entry`` the map entry whose newest frame that map
+  candidate reports its best pair. ``map_entry`` is the map entry whose newest frame that map
   frame is (``entry`` itself at offset 0; null when that frame is not a map entry's).
-  ``relative_pose`` relates those two frames.
+  ``relative_pose`` relates those two frames: a back-end adds the loop constraint between the
+  query frame ``query_stamp_ns`` and the map entry ``map_entry``.
 * ``verification`` (new in v2): the settings, whether candidates were re-ranked (verified
   first, by inliers; otherwise by distance) and whether the first candidate is verified
   (``verified``: what a SLAM back-end should require before adding a loop constraint).
 
 Version 1 ranked by single-window distance and accepted on ``accept_distance`` alone.
 Version 2 verified the newest frames only and had no ``frame_offset`` / ``map_entry``.
+Version 3 tried the window's pairs only and had no ``query_stamp_ns``.
 A later, incompatible change increments ``schema_version``; consumers should check it.
 :data:`JSON_SCHEMA` is the same contract as a JSON Schema (draft 2020-12) document, and
 :func:`validate` checks a parsed document against it without third-party packages.
@@ -107,7 +113,7 @@ import math
 from typing import Any, Sequence
 
 SCHEMA_NAME = 'vdna_pr_ros/candidates'
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 ORIGINS = ('map', 'online', 'store')
 STATUSES = ('verified', 'rejected', 'not_available', 'not_verifiable', 'skipped', 'off')
 
@@ -128,7 +134,7 @@ _RELATIVE_POSE = {
 _VERIFICATION = {
     'type': 'object',
     'required': ['status', 'verified', 'matches', 'inliers', 'inlier_ratio', 'model',
-                 'relative_pose', 'frame_offset', 'map_entry'],
+                 'relative_pose', 'frame_offset', 'map_entry', 'query_stamp_ns'],
     'properties': {'status': {'enum': list(STATUSES)}, 'verified': {'type': 'boolean'},
                    'matches': {'type': 'integer', 'minimum': 0},
                    'inliers': {'type': 'integer', 'minimum': 0},
@@ -136,7 +142,8 @@ _VERIFICATION = {
                    'model': {'enum': ['fundamental', 'essential', None]},
                    'relative_pose': _RELATIVE_POSE,
                    'frame_offset': {'type': 'integer', 'minimum': 0},
-                   'map_entry': {'type': ['integer', 'null'], 'minimum': 0}}}
+                   'map_entry': {'type': ['integer', 'null'], 'minimum': 0},
+                   'query_stamp_ns': {'type': ['integer', 'null']}}}
 _CANDIDATE = {
     'type': 'object',
     'required': ['rank', 'entry', 'stamp_ns', 'distance', 'sequence_score', 'speed', 'accepted',
@@ -225,7 +232,7 @@ def pose_dict(pose: Sequence[float] | None) -> dict | None:
 #: ``verification`` of a candidate nobody verified.
 NOT_VERIFIED = {'status': 'off', 'verified': False, 'matches': 0, 'inliers': 0,
                 'inlier_ratio': 0.0, 'model': None, 'relative_pose': None, 'frame_offset': 0,
-                'map_entry': None}
+                'map_entry': None, 'query_stamp_ns': None}
 
 
 def verification_info(enabled: bool = False, features: str = 'none', min_inliers: int = 0,

@@ -109,7 +109,8 @@ class VerifyJob:
     map_info: dict
     thumb: np.ndarray | None
     timer: StageTimer
-    #: The window's frames newest first, ``(stamp_ns, RGB)``, and each candidate's map frames.
+    #: The claimed query frames newest first, ``(stamp_ns, RGB or None when no longer held)``,
+    #: and each candidate's claimed map frames.
     frames: list
     pairs: list
 
@@ -223,8 +224,10 @@ class VprNode(Node):
         self._verify_slot = LatestSlot()
         # the frames of the current window (RGB kept by reference) and, on the verifier's
         # thread, their local features: consecutive windows share L - 1 frames
-        self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=self.pipeline.cfg.vdna.seq_len)
-        self._query_features = FeatureCache(2 * self.pipeline.cfg.vdna.seq_len)
+        # the frames a candidate can claim: the window's and its sequence's (D + L - 1)
+        claimable = self.pipeline.cfg.vdna.seq_len + self.pipeline.cfg.matching.sequence_length
+        self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=claimable)
+        self._query_features = FeatureCache(claimable + self.pipeline.cfg.vdna.seq_len)
         self._intrinsics: Intrinsics | None = None
         self._verifier_thread = None
         if self.pipeline.verifier is not None:
@@ -451,6 +454,8 @@ class VprNode(Node):
             if result is not None and result.candidates and self.cfg.node.publish_match_image:
                 thumb = self.pipeline.thumbnail(result.candidates[0]['entry'])
         for reason, count in resets.items():
+            if count != reset_before[reason] and reason == 'backwards':
+                self._forget_frames()  # stamps may now name other images
             if count != reset_before[reason]:
                 self.log.warn(f'reset:{reason}', f'window restarted: stamp {item.stamp_ns} '
                               + ('went backwards' if reason == 'backwards' else
@@ -463,14 +468,20 @@ class VprNode(Node):
         if self.pipeline.verifier is None:
             self._publish(item, result, map_info, thumb, timer)
             return
-        in_window = set(result.window_stamps)
-        frames = [(s, rgb) for s, rgb in reversed(self._recent) if s in in_window]
+        images = dict(self._recent)
+        frames = [(s, images.get(s)) for s in result.claimed_stamps]
         with self._lock:
-            pairs = self.pipeline.candidate_pairs(result.candidates)
+            pairs = self.pipeline.candidate_pairs(result)
         old = self._verify_slot.swap(VerifyJob(item, result, map_info, thumb, timer, frames,
                                                pairs))
         if old is not None:
             self._publish_unverified(old)
+
+    def _forget_frames(self) -> None:
+        """Drop the query frames' features and pair outcomes, which are keyed by stamp."""
+        self._query_features.clear()
+        if self.pipeline.verifier is not None:
+            self.pipeline.verifier.memo.clear()
 
     def _publish_unverified(self, job: VerifyJob) -> None:
         """Publish a window the verifier had no time for, its candidates ``skipped``."""

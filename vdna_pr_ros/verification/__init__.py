@@ -4,7 +4,7 @@ Geometric verification of place-recognition candidates with local features (no R
 :mod:`.features` extracts ORB/SIFT keypoints, :mod:`.matching` matches descriptors (ratio
 test, cross-check), :mod:`.geometry` fits the fundamental or essential matrix with RANSAC and
 recovers the relative pose, :mod:`.store` keeps every map entry's features in the map file,
-:mod:`.window` pairs a query window's frames with a map entry's window frames,
+:mod:`.window` pairs the frames a candidate claims (its window and its sequence's path),
 :mod:`.verifier` verifies the top candidates of a query within a time budget.
 """
 
@@ -15,13 +15,15 @@ from vdna_pr_ros.verification.geometry import (
     SKIPPED, STATUSES, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.store import LocalFeatureStore
 from vdna_pr_ros.verification.verifier import (
-    intrinsics_from_config, rerank, status_counts, Verifier)
-from vdna_pr_ros.verification.window import FeatureCache, MapFrames, MapPairs, QueryFrames
+    intrinsics_from_config, PairMemo, rerank, status_counts, Verifier)
+from vdna_pr_ros.verification.window import (
+    claimed_frames, FeatureCache, map_claim_frames, MapFrames, MapPairs, path_frames,
+    query_claim_frames, QueryFrames)
 
 __all__ = [
-    'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config',
-    'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'MapFrames', 'MapPairs', 'NOT_AVAILABLE',
+    'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config',
+    'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames', 'MapFrames', 'MapPairs', 'NOT_AVAILABLE',
     'NOT_VERIFIABLE', 'OFF',
-    'PairResult', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts', 'STATUSES',
+    'PairMemo', 'PairResult', 'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts', 'STATUSES',
     'verify_pair', 'VERIFIED', 'Verifier',
 ]

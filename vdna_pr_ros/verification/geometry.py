@@ -67,11 +67,13 @@ class PairResult:
     translation: tuple[float, float, float] | None = None
     model: str = ''
     time_ms: float = 0.0
-    #: Which pair of the two windows this is: the query frame ``frame_offset`` frames before
-    #: the query's newest against the map frame as far before the entry's newest.
+    #: Which claimed pair this is: the query frame ``frame_offset`` frames before the query's
+    #: newest (see verification.window for the map frame it is paired with).
     frame_offset: int = 0
     #: The map entry whose newest frame is that map frame (None: not in the map).
     map_entry: int | None = None
+    #: The key of that query frame (the node: its header stamp in ns; None: unknown).
+    query_key: int | None = None
 
     @property
     def verified(self) -> bool:
@@ -94,7 +96,8 @@ class PairResult:
                 'inliers': self.inliers, 'inlier_ratio': round(self.inlier_ratio, 4),
                 'model': self.model or None, 'relative_pose': pose,
                 'frame_offset': int(self.frame_offset),
-                'map_entry': None if self.map_entry is None else int(self.map_entry)}
+                'map_entry': None if self.map_entry is None else int(self.map_entry),
+                'query_stamp_ns': None if self.query_key is None else int(self.query_key)}
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,10 @@ Verification of a query's best candidates within a time budget, and re-ranking.
 
 :class:`Verifier` holds the extractor and the RANSAC settings of a ``verify`` config section;
 :meth:`Verifier.verify` checks the first ``top_k`` candidates against the map's stored local
-features, each on the aligned frame pairs of the two windows (:mod:`.window`), and stops when
-the budget is spent (the rest are ``skipped``); :func:`rerank` puts
+features, each on the frame pairs the candidate claims (:mod:`.window`), and stops when
+the budget is spent (the rest are ``skipped``). Consecutive windows claim mostly the same
+pairs, so each pair's outcome is kept (:class:`PairMemo`) and a stream pays for about one new
+pair per candidate and window; :func:`rerank` puts
 verified candidates first, each group in descriptor order. Verification is a yes/no test of a
 place hypothesis, as in RTAB-Map and ORB-SLAM, not a similarity: the inlier count grows with
 texture and view overlap, so the most-inliers candidate can be a neighbouring place.
@@ -12,13 +14,15 @@ texture and view overlap, so the most-inliers candidate can be a neighbouring pl
 
 from __future__ import annotations
 
+from collections import OrderedDict
+import dataclasses
 import time
 from typing import Callable, Sequence
 
 from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
-    SKIPPED, verify_pair)
+    SKIPPED, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.window import MapPairs, QueryFrames
 
 
@@ -27,6 +31,40 @@ def intrinsics_from_config(cfg) -> Intrinsics | None:
     if cfg.fx > 0 and cfg.fy > 0 and cfg.cx > 0 and cfg.cy > 0:
         return Intrinsics(cfg.fx, cfg.fy, cfg.cx, cfg.cy)
     return None
+
+
+class PairMemo:
+    """Outcomes of frame pairs, by (query frame key, map entry); the ``size`` most recent."""
+
+    #: Outcomes that do not change when asked again (the others depend on what is stored).
+    FINAL = (VERIFIED, REJECTED, NOT_VERIFIABLE)
+
+    def __init__(self, size: int = 4096) -> None:
+        """Keep at most ``size`` outcomes."""
+        self.size = max(1, int(size))
+        self._items: OrderedDict[tuple[int, int], PairResult] = OrderedDict()
+
+    def get(self, key: tuple[int, int]) -> PairResult | None:
+        """Return a copy of the outcome stored for ``key``, or None."""
+        found = self._items.get(key)
+        return None if found is None else dataclasses.replace(found, time_ms=0.0)
+
+    def put(self, key: tuple[int, int], result: PairResult) -> None:
+        """Store ``result`` for ``key`` when it is final, dropping the oldest beyond ``size``."""
+        if result.status not in self.FINAL:
+            return
+        self._items[key] = dataclasses.replace(result)
+        self._items.move_to_end(key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+
+    def clear(self) -> None:
+        """Forget every outcome (frame keys were reused, e.g. stamps went backwards)."""
+        self._items.clear()
+
+    def __len__(self) -> int:
+        """Return the number of outcomes kept."""
+        return len(self._items)
 
 
 class Verifier:
@@ -38,6 +76,7 @@ class Verifier:
         self.extractor = FeatureExtractor.from_config(cfg)
         self.params = GeometryParams.from_config(cfg, self.extractor.norm)
         self.intrinsics = intrinsics_from_config(cfg)
+        self.memo = PairMemo()
 
     def verify(self, query: QueryFrames, entries: Sequence[int],
                pairs_of: Callable[[int, int], MapPairs],
@@ -46,9 +85,11 @@ class Verifier:
         """
         Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
-        ``pairs_of(entry, n)`` gives the entry's first ``n`` window frames, newest first (see
-        :mod:`.window`). A candidate is verified when one aligned pair is, trying the newest
-        first; it then reports that pair, otherwise its best rejected one. Only the first
+        ``pairs_of(entry, n)`` gives the entry's first ``n`` claimed map frames, newest first,
+        paired with ``query``'s frames (see :mod:`.window`). A candidate is verified when one
+        pair is, trying the newest first; it then reports that pair, otherwise its best
+        rejected one. Pairs already tried (same query frame key, same map entry) are not
+        computed again (:attr:`memo`). Only the first
         ``top_k`` are verified (the others get ``off``); once ``budget_ms`` (default
         ``verify.budget_ms``; 0 = no limit) is spent, the rest get ``skipped``. ``k_map``
         defaults to ``k_query``: the same camera, possibly at another resolution.
@@ -88,9 +129,15 @@ class Verifier:
         for k, (held, cand) in enumerate(pairs[:len(query)]):
             if k and deadline is not None and time.perf_counter() >= deadline:
                 break
-            result = self._pair(query.features(k) if cand is not None else None, cand,
-                                k_query, k_map)
-            result.frame_offset, result.map_entry = k, held
+            key = (query.key(k), int(held)) \
+                if held is not None and query.key(k) is not None else None
+            result = self.memo.get(key) if key is not None else None
+            if result is None:
+                result = self._pair(query.features(k) if cand is not None else None, cand,
+                                    k_query, k_map)
+                if key is not None:
+                    self.memo.put(key, result)
+            result.frame_offset, result.map_entry, result.query_key = k, held, query.key(k)
             if result.verified:
                 return result
             if _rank(result) > _rank(best):

@@ -1,17 +1,24 @@
 """
-The frames of a place hypothesis: a query window against a map entry's window.
+The frames of a place hypothesis: a query window, and the sequence behind it, against the map.
 
-A candidate says that the query's window of L frames shows the place of the entry's window,
-frame for frame: the query frame ``k`` frames before its newest shows what the map frame ``k``
-frames before the entry's newest shows. Verification tests those aligned pairs (newest first)
-and calls the candidate verified when one of them is, so one frame blurred, occluded or seen
-from the far side of the path does not reject a place that the rest of the window shows.
+A candidate claims more than one frame pair. Its window says that the query's L frames show
+the entry's L frames, frame for frame; with sequence matching (depth D) it also says that each
+of the last D query windows showed the map window on its matched path, ``round(entry - speed
+* s)`` for the window ``s`` windows back. Together these pair every query frame since the
+sequence began (up to D + L - 1 of them) with one map frame: the query frame ``k`` frames
+before the newest is in the query windows ``s = max(0, k - L + 1) .. min(k, D - 1)``, and the
+most recent of them, ``s = max(0, k - L + 1)``, pairs it with frame ``j = k - s`` before the
+newest of path window ``round(entry - speed * s)`` (:func:`claimed_frames`,
+:func:`path_frames`). Verification tests those pairs, newest first, and calls the candidate
+verified when one of them is: a frame blurred, occluded or seen from the far side of the path
+does not reject a place that the rest of the matched sequence shows. With D = 1 the pairs are
+the window's own.
 
-:class:`QueryFrames` holds the query window's frames newest first and extracts each frame's
+:class:`QueryFrames` holds the claimed query frames newest first and extracts each frame's
 local features once, on first use (:class:`FeatureCache` keeps them across windows, which
-share L - 1 frames). :class:`MapFrames` finds, for an entry, the entries whose newest frames
-are its window's frames (in a map built with a window per frame they are the entries just
-before it) and their stored features.
+share frames). :class:`MapFrames` finds, for a candidate, the entries whose newest frames are
+the claimed map frames (in a map built with a window per frame, the entry ``j`` before a window
+holds its frame ``j``) and their stored features.
 """
 
 from __future__ import annotations
@@ -27,6 +34,58 @@ from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
 MapPairs = Sequence[tuple[int | None, LocalFeatures | None]]
 
 
+def claimed_frames(seq_len: int, depth: int, n: int | None = None) -> list[tuple[int, int]]:
+    """
+    ``(s, j)`` for the claimed query frames ``k = 0, 1, ...`` (newest first), at most ``n``.
+
+    Frame ``k`` is frame ``j`` before the newest of the query window ``s`` windows back: the
+    most recent window holding it. A sequence of ``depth`` windows of ``seq_len`` frames
+    claims ``depth + seq_len - 1`` frames (the window's own ``seq_len`` when ``depth`` <= 1).
+    """
+    span = max(1, int(depth)) + int(seq_len) - 1
+    span = span if n is None else min(span, int(n))
+    return [(max(0, k - seq_len + 1), k - max(0, k - seq_len + 1)) for k in range(span)]
+
+
+def path_frames(entry: int, speed: float, seq_len: int, depth: int,
+                n: int | None = None) -> list[tuple[int, int]]:
+    """
+    ``(map window, j)`` paired with the claimed query frames ``k = 0, 1, ...`` of a candidate.
+
+    The query window ``s`` back was matched to map window ``round(entry - speed * s)`` (the
+    sequence's straight path, rounded as the matcher rounds it); its frame ``j`` pairs with
+    that window's frame ``j``. Windows before the map's first are left out (the list stops).
+    """
+    out = []
+    for s, j in claimed_frames(seq_len, depth, n):
+        window = int(np.rint(entry - speed * s))
+        if window < 0:
+            break
+        out.append((window, j))
+    return out
+
+
+def query_claim_frames(windows: np.ndarray, q: int, depth: int,
+                       n: int | None = None) -> list[int]:
+    """
+    Frame numbers of query window ``q``'s claimed frames, newest first (-1: unknown).
+
+    ``windows`` (Q, L): each window's frame numbers oldest first, consecutive windows of one
+    stream (offline evaluation), so the window ``s`` back is row ``q - s``.
+    """
+    out = []
+    for s, j in claimed_frames(windows.shape[1], min(depth, q + 1), n):
+        out.append(int(windows[q - s, -1 - j]))
+    return out
+
+
+def map_claim_frames(windows: np.ndarray, entry: int, speed: float, depth: int,
+                     n: int | None = None) -> list[int]:
+    """Frame numbers of a candidate's claimed map frames (``windows`` (N, L): map windows)."""
+    return [int(windows[w, -1 - j]) for w, j in path_frames(entry, speed, windows.shape[1],
+                                                              depth, n) if w < len(windows)]
+
+
 class FeatureCache:
     """Local features by frame key (a stamp), the ``size`` most recently stored."""
 
@@ -39,6 +98,10 @@ class FeatureCache:
         """Return the features stored for ``key``, or None."""
         return self._items.get(int(key))
 
+    def clear(self) -> None:
+        """Forget every frame (frame keys were reused, e.g. stamps went backwards)."""
+        self._items.clear()
+
     def put(self, key: int, features: LocalFeatures) -> None:
         """Store ``features`` for ``key``, dropping the oldest beyond ``size``."""
         self._items[int(key)] = features
@@ -48,7 +111,7 @@ class FeatureCache:
 
 
 class QueryFrames:
-    """A query window's frames newest first: ``(key, RGB image or LocalFeatures)`` each."""
+    """Claimed query frames newest first: ``(key, RGB image, LocalFeatures or None)`` each."""
 
     def __init__(self, extractor: FeatureExtractor, frames: Sequence[tuple[int, Any]],
                  cache: FeatureCache | None = None) -> None:
@@ -63,23 +126,35 @@ class QueryFrames:
         return cls(None, frames)  # type: ignore[arg-type]
 
     @classmethod
-    def single(cls, features: LocalFeatures, key: int = 0) -> 'QueryFrames':
-        """One frame whose features are known (newest-frame-only verification)."""
+    def single(cls, features: LocalFeatures, key: int | None = None) -> 'QueryFrames':
+        """One frame whose features are known (newest-frame-only verification).
+
+        Without a ``key`` its pairs are not remembered (:class:`~.verifier.PairMemo`).
+        """
         return cls.from_features([(key, features)])
 
     def __len__(self) -> int:
         """Return the number of frames."""
         return len(self.frames)
 
-    def features(self, k: int) -> LocalFeatures:
-        """Return the features of the frame ``k`` before the newest (extracted once)."""
+    def key(self, k: int) -> int | None:
+        """Return the key (stamp or frame number) of the frame ``k`` before the newest."""
+        key = self.frames[k][0]
+        return None if key is None else int(key)
+
+    def features(self, k: int) -> LocalFeatures | None:
+        """Return the features of the frame ``k`` before the newest (extracted once).
+
+        None when the frame is not at hand (its pairs are then ``not_available``).
+        """
         key, item = self.frames[k]
         if isinstance(item, LocalFeatures):
             return item
-        found = self.cache.get(key)
-        if found is None:
+        found = self.cache.get(key) if key is not None else None
+        if found is None and item is not None:
             found = self.extractor.extract(item)
-            self.cache.put(key, found)
+            if key is not None:
+                self.cache.put(key, found)
         return found
 
 
@@ -92,26 +167,34 @@ class MapFrames:
         self._sorted_n = -1
         self._order = self._newest = np.zeros(0, np.int64)
 
+    def frame_entry(self, window: int, j: int) -> int | None:
+        """The entry whose newest frame is frame ``j`` before ``window``'s newest, or None."""
+        stamps = self.db.stamps_ns
+        if not 0 <= window < len(stamps) or j >= stamps.shape[1]:
+            return None
+        sources = self.db.source_ids
+        wanted = int(stamps[window, -1 - j])
+        guess = window - j  # one entry per frame: the entry j before holds it
+        if guess >= 0 and stamps[guess, -1] == wanted and sources[guess] == sources[window]:
+            return guess
+        return self._lookup(wanted, int(sources[window]))
+
     def window_entries(self, entry: int, pairs: int) -> list[int | None]:
         """Entries whose newest frame is frame ``k`` before ``entry``'s newest, k < pairs."""
-        stamps = self.db.stamps_ns
-        sources = self.db.source_ids
-        window = stamps[entry]
-        out: list[int | None] = []
-        for k in range(min(pairs, len(window))):
-            wanted = int(window[-1 - k])
-            guess = entry - k  # one entry per frame: the entry k before holds it
-            if guess >= 0 and stamps[guess, -1] == wanted and sources[guess] == sources[entry]:
-                out.append(guess)
-            else:
-                out.append(self._lookup(wanted, int(sources[entry])))
-        return out
+        return [self.frame_entry(entry, k)
+                for k in range(min(pairs, self.db.stamps_ns.shape[1]))]
 
-    def pairs(self, entry: int, pairs: int) -> MapPairs:
-        """``(entry holding the frame, its features)`` for the window's frames, newest first."""
+    def pairs(self, entry: int, pairs: int, speed: float = 1.0, depth: int = 1) -> MapPairs:
+        """
+        ``(entry holding the frame, its features)`` for a candidate's claimed map frames.
+
+        At most ``pairs``, newest first, along the candidate's path (:func:`path_frames`);
+        with ``depth`` 1 they are the entry's own window frames.
+        """
         store = self.db.local_features
         out = []
-        for held in self.window_entries(entry, pairs):
+        for window, j in path_frames(entry, speed, self.db.seq_len, depth, pairs):
+            held = self.frame_entry(window, j)
             feats = store.get(held) if store is not None and held is not None \
                 and held < len(store) else None
             out.append((held, feats))
