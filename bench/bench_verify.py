@@ -11,8 +11,9 @@ pairs only (``verify.window_pairs`` 1), the ``window``'s L pairs (5), and the de
 three are ``cold``: each query is verified with an empty pair memo (a candidate seen for the
 first time, the costliest case). The ``sequence, streamed`` row verifies every consecutive
 window in stream order with the memo kept, as the node does. Reported per query: feature
-extraction of one frame (the node describes each frame once), verification of the 5 candidates (matching + RANSAC) in wall and CPU time, p50/p95, and the
-candidates verified, with the machine's load average. Images are detected at
+extraction of one frame (the node describes each frame once), verification of the 5
+candidates (matching + RANSAC) in wall and CPU time, p50/p95, and the candidates verified,
+with the machine's load average. Images are detected at
 ``verify.max_side`` (640 px).
 
 Usage: python bench/bench_verify.py [--shared ../shared] [--queries 60] [--features 1000]
