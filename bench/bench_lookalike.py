@@ -10,14 +10,16 @@ pair may pass. The same is reported for Gardens Point day_left frames against th
 (the same route): pairs near the query's own place should verify, and pairs more than
 ``--far`` frames away are look-alikes of the same campus that should not.
 
-The last row tests whole wrong hypotheses the way the node verifies them: every day_left
-query window (L = 5) with a full sequence behind it (D = 25) is given candidates more than
-``--far`` frames from its place (offsets ``--offsets``, each at the slowest, unit and fastest
-matching speed), and each candidate's every claimed frame pair (up to D + L - 1 = 29) is
-tried as the default ``verify`` settings do. No hypothesis may verify.
+The second table tests whole wrong hypotheses the way the node verifies them: every
+day_left query window (L = 5) with a full sequence behind it (D = 25) is given candidates
+``--offsets`` frames from its place (either side, each at the slowest, unit and fastest
+matching speed), verified with the newest pair only, the window's pairs, or every claimed
+pair (the default, up to D + L - 1 = 29). Far-away candidates must never verify; near misses
+show how far the fundamental-matrix test reaches along a route (it checks that two views
+overlap, not that they are within the ground truth's +-2 frames).
 
 Usage: python bench/bench_lookalike.py [--shared ../shared] [--queries 20] [--upscale 10]
-       [--offsets 12 25 50 100] [--out bench/results/lookalike.md]
+       [--offsets 3 6 12 25 50] [--out bench/results/lookalike.md]
 """
 
 from __future__ import annotations
@@ -60,13 +62,14 @@ def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
     return counts, len(queries) * len(maps), best, most
 
 
-def wrong_hypotheses(verifier: Verifier, queries: list, maps: dict, offsets: list[int],
-                     depth: int) -> tuple[int, int, int]:
-    """Verify far-away candidates of every full-sequence query window: (tried, verified, pairs)."""
-    cfg = MatchingConfig()
-    speeds = sorted({cfg.speed_min, 1.0, cfg.speed_max})
+def wrong_hypotheses(cfg: VerifyConfig, queries: list, maps: dict, offsets: list[int],
+                     depth: int, pairs: int) -> dict[int, tuple[int, int]]:
+    """Verify off-place candidates of full-sequence windows: {|offset|: (tried, verified)}."""
+    matching = MatchingConfig()
+    speeds = sorted({matching.speed_min, 1.0, matching.speed_max})
     span = depth + SEQ_LEN - 1
-    tried = verified = 0
+    verifier = Verifier(dataclass_copy(cfg, window_pairs=pairs))
+    out: dict[int, list[int]] = {abs(o): [0, 0] for o in offsets}
     for newest in range(span - 1, len(queries)):
         query = QueryFrames.from_features([(newest - k, queries[newest - k])
                                            for k in range(span)])
@@ -75,12 +78,29 @@ def wrong_hypotheses(verifier: Verifier, queries: list, maps: dict, offsets: lis
                 entry = newest + offset
                 if not span <= entry < len(maps):
                     continue
-                pairs = [(w - j, maps.get(w - j)) for w, j in
-                         path_frames(entry, speed, SEQ_LEN, depth)]
-                result = verifier.verify(query, [entry], lambda *_: pairs, budget_ms=0)[0]
-                tried += 1
-                verified += int(result.verified)
-    return tried, verified, len(verifier.memo)
+                claimed = [(w - j, maps.get(w - j)) for w, j in
+                           path_frames(entry, speed, SEQ_LEN, depth)]
+                result = verifier.verify(query, [entry], lambda _, n: claimed[:n],
+                                         budget_ms=0)[0]
+                out[abs(offset)][0] += 1
+                out[abs(offset)][1] += int(result.verified)
+    return {k: (v[0], v[1]) for k, v in out.items()}
+
+
+def hypothesis_table(cfg: VerifyConfig, queries: list, maps: dict, offsets: list[int]) -> str:
+    """One row per pair rule: the share of off-place candidates verified, per distance."""
+    depth = MatchingConfig().sequence_length
+    rows = []
+    for label, pairs in (('newest frames only (1)', 1), (f'window ({SEQ_LEN})', SEQ_LEN),
+                         (f'every claimed pair (0: up to {depth + SEQ_LEN - 1}), default', 0)):
+        found = wrong_hypotheses(cfg, queries, maps, offsets, depth, pairs)
+        cells = ' | '.join(f'{100 * v / t:.1f} % of {t}' for t, v in
+                           (found[k] for k in sorted(found)))
+        rows.append(f'| {label} | {cells} |')
+    dist = sorted({abs(o) for o in offsets})
+    return ('| pairs tried (verify.window_pairs) | '
+            + ' | '.join(f'{d} frames off' for d in dist) + ' |\n|---|'
+            + '---:|' * len(dist) + '\n' + '\n'.join(rows))
 
 
 def main() -> int:
@@ -90,7 +110,7 @@ def main() -> int:
     p.add_argument('--queries', type=int, default=20)
     p.add_argument('--upscale', type=int, default=10)
     p.add_argument('--far', type=int, default=10)
-    p.add_argument('--offsets', type=int, nargs='+', default=[12, 25, 50, 100])
+    p.add_argument('--offsets', type=int, nargs='+', default=[3, 6, 12, 25, 50])
     p.add_argument('--out', default='')
     args = p.parse_args()
     shared = Path(args.shared) / 'data'
@@ -119,18 +139,17 @@ def main() -> int:
                     f'{most} | {best} | {counts} |')
     day_left = [verifier.extractor.extract(read_image_file(gp / 'day_left' / f'Image{i:03d}.jpg'))
                 for i in range(200)]
-    offsets = sorted({o * sign for o in args.offsets if o > args.far for sign in (-1, 1)})
-    depth = MatchingConfig().sequence_length
-    tried, wrong, pairs = wrong_hypotheses(verifier, day_left, maps, offsets, depth)
-    rows.append(f'| Gardens Point day_left windows, wrong hypotheses: candidates {offsets} '
-                f'frames away, speeds 0.8 / 1 / 1.25, every claimed pair (D = {depth}, L = '
-                f'{SEQ_LEN}) | {tried} hypotheses | {pairs} distinct | {wrong} verified '
-                'hypotheses | | | |')
+    offsets = sorted({o * sign for o in args.offsets for sign in (-1, 1)})
+    hypotheses = hypothesis_table(cfg, day_left, maps, offsets)
     load = ' / '.join(f'{v:.2f}' for v in os.getloadavg())
     table = ('| queries vs the 200 Gardens Point day_right frames | queries | pairs | '
              'verified pairs | most matches | most inliers | statuses |\n'
              '|---|---:|---:|---:|---:|---:|---|\n'
-             + '\n'.join(rows) + f'\n\nmin_inliers {cfg.min_inliers}, {cfg.max_features} '
+             + '\n'.join(rows)
+             + '\n\nOff-place candidates of every day_left window with a full sequence (D = '
+             f'{MatchingConfig().sequence_length}, L = {SEQ_LEN}) at speeds 0.8 / 1 / 1.25, '
+             'verified:\n\n' + hypotheses
+             + f'\n\nmin_inliers {cfg.min_inliers}, {cfg.max_features} '
              f'{cfg.features.upper()} features; load average {load}')
     print(table)
     if args.out:

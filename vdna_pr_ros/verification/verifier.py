@@ -108,8 +108,8 @@ class Verifier:
                 out.append(PairResult(SKIPPED))
                 continue
             t0 = time.perf_counter()
-            result = self._candidate(query, pairs_of(int(entry), n_pairs), k_query, k_map,
-                                     deadline)
+            result = self._candidate(query, pairs_of(int(entry), n_pairs)[:n_pairs], k_query,
+                                     k_map, deadline)
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
