@@ -170,7 +170,7 @@ _ACCEPTANCE = {'type': 'object',
                               'agree_m': {'type': 'integer', 'minimum': 1},
                               'accept_distance': _UNIT}}
 
-#: The v3 contract as a JSON Schema document (for consumers that use a validator library).
+#: The v4 contract as a JSON Schema document (for consumers that use a validator library).
 JSON_SCHEMA: dict = {
     '$schema': 'https://json-schema.org/draft/2020-12/schema',
     'title': 'vdna_pr_ros place-recognition candidates',
@@ -248,7 +248,7 @@ def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
                   accepted: bool, candidates: Sequence[dict], latency_ms: dict,
                   verification: dict | None = None) -> dict:
     """
-    Assemble a v3 document.
+    Assemble a v4 document.
 
     ``candidates`` (best first) hold entry, stamp_ns, distance (or None), sequence_score,
     speed, origin, pose and optionally ``verification`` (:meth:`PairResult.to_dict`);
