@@ -53,6 +53,10 @@ methods:
   - {label: VDNA-PR_all, method: vdna-pr}
   - {label: VDNA-PR_W, method: vdna-pr-w}
   - {label: VDNA-PR (last 3 layers), method: vdna-pr, selection: '-3:-1'}
+  # the node's whole pipeline: normalisation + sequence matching + acceptance, then geometric
+  # verification (Nordland's 64x32 frames are not verifiable: its verified column is 0)
+  - {label: VDNA quantile (all) + node pipeline, method: vdna-quantile, pipeline: verified}
+  - {label: VDNA-PR_all + node pipeline, method: vdna-pr, pipeline: verified}
 sequence_study:
   methods: [GAP (sequence mean), SeqSLAM, SeqVLAD_calib, VDNA quantile (all), VDNA-PR_all]
   lengths: [[1, 5], [5, 1], [5, 5], [15, 15], [25, 25]]

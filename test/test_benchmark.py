@@ -40,6 +40,8 @@ def _config(tmp_path) -> dict:
             {'label': 'VDNA-PR_all', 'method': 'vdna-pr'},
             {'label': 'SeqVLAD two layers', 'method': 'seqvlad-calib', 'selection': '-2:-1'},
             {'label': 'Nonsense', 'method': 'no-such-method'},
+            {'label': 'VDNA quantile node', 'method': 'vdna-quantile', 'pipeline': 'verified'},
+            {'label': 'SeqSLAM matched', 'method': 'seqslam', 'pipeline': 'matched'},
         ],
         'sequence_study': {'methods': ['VDNA quantile', 'SeqSLAM'],
                            'lengths': [[1, 3], [3, 1], 2]},
@@ -68,6 +70,12 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert '## Sequence length' in table and '| Method | 1/3 | 3/1 | 2/2 |' in table
     assert '| 11 | Conv_1 |' in table
     assert 'GP tiny' in capsys.readouterr().out
+    # the node's pipeline: matching stage and verification, scored by the node's rule
+    assert '| GP tiny R@100%P | GP tiny R@100%P verified |' in table
+    node_row = rows['VDNA quantile node [verified]'].rstrip(' |').split(' | ')
+    assert all(cell.replace('.', '').isdigit() for cell in node_row[-2:]), node_row
+    assert rows['VDNA quantile'].endswith('| - | - |')
+    assert 'n/a [' in rows['SeqSLAM matched [matched]'] and 'no window descriptors' in table
 
     doc = json.loads((out / 'results.json').read_text())
     assert doc['kind'] == 'vdna_pr_ros.bench_results' and doc['schema_version'] == 1
@@ -79,6 +87,13 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert 0.0 <= cells['VDNA EMD']['recall']['1'] <= cells['VDNA EMD']['recall']['5'] <= 1.0
     assert cells['GAP single']['queries'] == 12
     assert cells['Nonsense']['status'] == 'n/a'
+    node = cells['VDNA quantile node']['precision']
+    assert 0.0 <= node['r100p_verified'] <= node['r100p'] <= 1.0
+    # the walks' frames 40-52 overlap: the verifier reads them (numbered from the range's
+    # start, as the windows are) and verifies most rank-1s
+    assert node['verified_queries'] >= 5 and cells['VDNA quantile']['precision'] == {}
+    verified = json.loads((out / 'results' / 'GP_tiny' / 'VDNA_quantile_node.json').read_text())
+    assert verified['extra']['verification']['config']['window_pairs'] == 0
     assert len(doc['layer_study']['GP tiny']['vdna-quantile']) == 11
     assert set(doc['sequence_study']['GP tiny']['SeqSLAM']) == {'1/3', '3/1', '2/2'}
     assert (out / 'layers_r1.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
@@ -140,6 +155,9 @@ def test_bench_spec_validation():
         bench_from_dict(_minimal(sequence_study={'lengths': [[0, 5]]}))
     with pytest.raises(ConfigError, match=r"unknown key\(s\) \['vdnaa'\]; valid keys: \['cach"):
         bench_from_dict(_minimal(vdnaa={}))
+    with pytest.raises(ConfigError, match=r"methods\[0\].pipeline 'fast' is not one of"):
+        bench_from_dict({**_minimal(), 'methods': [{'label': 'a', 'method': 'gap',
+                                                    'pipeline': 'fast'}]})
     with pytest.raises(ConfigError, match='does not exist'):
         load_bench('/nonexistent/bench.yaml')
 

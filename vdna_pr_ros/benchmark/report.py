@@ -2,8 +2,10 @@
 Benchmark outputs: Markdown tables (paper Tables I-III), a JSON file and the layer plot.
 
 ``table.md``: rows = methods, columns = datasets, each R@1 and R@5 (percent, over queries with
-a positive), plus the descriptor size per window; ``n/a [k]`` cells point to the reason under
-the table. Then the sequence-length study (map/query lengths) and R@1 per single layer.
+a positive), plus the descriptor size per window (and, when a row runs the node's pipeline,
+recall at 100 % precision without and with verification per dataset); ``n/a [k]`` cells
+point to the reason under the table. Then the sequence-length study (map/query lengths) and
+R@1 per single layer.
 ``results.json``: kind ``vdna_pr_ros.bench_results`` version 1, the spec, per-dataset inputs
 (frames, calibration), and every cell. ``layers_r1.png``: R@1 per single layer and dataset
 (paper Fig. 3).
@@ -64,16 +66,30 @@ def main_table(spec: BenchSpec, results: dict) -> list[str]:
     head = ['Method', 'Descriptor size', 'L (map/query)']
     for name in names:
         head += [f'{name} R@1', f'{name} R@5']
-    lines = [_row(head), _row(['---'] * 3 + ['---:'] * (2 * len(names)))]
+    piped = any(m.pipeline != 'plain' for m in spec.methods)
+    if piped:
+        for name in names:
+            head += [f'{name} R@100%P', f'{name} R@100%P verified']
+    lines = [_row(head), _row(['---'] * 3 + ['---:'] * ((4 if piped else 2) * len(names)))]
     seq_len = spec.config.vdna.seq_len
     for m in spec.methods:
         cells = [results['table'][name].get(m.label) for name in names]
-        row = [m.label.replace('|', '/'), _size([c for c in cells if c]),
+        label = m.label if m.pipeline == 'plain' else f'{m.label} [{m.pipeline}]'
+        row = [label.replace('|', '/'), _size([c for c in cells if c]),
                f'{m.map_len or seq_len}/{m.query_len or seq_len}']
         for cell in cells:
             row += [notes.cell(cell, 1), notes.cell(cell, 5)]
+        if piped:
+            for cell in cells:
+                row += [_percent(cell, 'r100p'), _percent(cell, 'r100p_verified')]
         lines.append(_row(row))
     return lines + [''] + notes.lines()
+
+
+def _percent(cell: Cell | None, key: str) -> str:
+    """A cell's precision figure in percent, ``-`` where its row did not measure it."""
+    value = cell.precision.get(key) if cell is not None and cell.status == 'ok' else None
+    return '-' if value is None else f'{100 * value:.1f}'
 
 
 def sequence_tables(spec: BenchSpec, results: dict) -> list[str]:

@@ -23,17 +23,20 @@ from dataclasses import asdict, dataclass, field, replace
 import logging
 from pathlib import Path
 import time
+from typing import Iterator
 
 import numpy as np
 
 from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.backbones.base import Backbone
-from vdna_pr_ros.benchmark.data import DatasetRun, method_config, prepare_dataset, slug
+from vdna_pr_ros.benchmark.data import (DatasetRun, frame_range, method_config,
+                                        prepare_dataset, slug)
 from vdna_pr_ros.benchmark.spec import BenchSpec, MethodSpec
-from vdna_pr_ros.config import DescriptorConfig
+from vdna_pr_ros.config import Config, DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, VdnaPrError
 from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, rank_windows,
-                                             Side, window_ids)
+                                             Side, window_frames, window_ids)
+from vdna_pr_ros.evaluation.verified import source_pairs, verify_results
 from vdna_pr_ros.evaluation.report import write_results_json
 from vdna_pr_ros.methods import build_method, Method
 from vdna_pr_ros.pipeline.streaming import TraverseWindows
@@ -53,6 +56,9 @@ class Cell:
     map_entries: int = 0
     queries: int = 0
     size: str = ''
+    #: With the matching stage: ``r100p`` (recall at 100 % precision), and with verification
+    #: ``r100p_verified`` and ``verified_queries`` (rank 1 verified).
+    precision: dict = field(default_factory=dict)
 
     def r(self, n: int) -> float | None:
         """Return Recall@n in [0, 1], None when not applicable."""
@@ -66,9 +72,10 @@ def _key(cfg: DescriptorConfig) -> tuple:
 class DatasetBench:
     """Per-dataset state: built and map-fitted methods, finished cells, shared descriptors."""
 
-    def __init__(self, run: DatasetRun, top_k: int) -> None:
-        """Start with nothing built."""
+    def __init__(self, run: DatasetRun, top_k: int, config: Config | None = None) -> None:
+        """Start with nothing built; ``config`` gives the matching and verify sections."""
         self.run, self.top_k = run, top_k
+        self.config = config or Config()
         self.meta = run.calibration.meta()
         self._methods: dict[tuple, Method | VdnaPrError] = {}
         self._cells: dict[tuple, Cell] = {}
@@ -127,30 +134,42 @@ class DatasetBench:
                             query_len, k)
 
     def cell(self, cfg: DescriptorConfig, lengths: tuple[int, int], max_places: int = 0,
-             out: Path | None = None, label: str = '') -> Cell:
+             out: Path | None = None, label: str = '', pipeline: str = 'plain') -> Cell:
         """Evaluate one method at one map/query length pair (once); n/a with the reason."""
-        key = (_key(cfg), lengths, max_places)
+        key = (_key(cfg), lengths, max_places, pipeline)
         if key not in self._cells or out is not None:
             try:
                 self._cells[key] = self._evaluate(self.method(cfg), *lengths, max_places, out,
-                                                  label)
+                                                  label, pipeline)
             except VdnaPrError as err:
                 LOG.warning('not applicable: %s', err)
                 self._cells[key] = Cell('n/a', reason=str(err))
         return self._cells[key]
 
     def _evaluate(self, method: Method, map_len: int, query_len: int, max_places: int,
-                  out: Path | None, label: str) -> Cell:
+                  out: Path | None, label: str, pipeline: str = 'plain') -> Cell:
         run = self.run
         places = window_ids(run.map_feats, map_len).size
         if max_places and places > max_places:
             raise ConfigError(f'{method.name} is limited to {max_places} map places '
                               f'(max_places); this map has {places}')
+        if pipeline != 'plain' and not method.has_descriptor:
+            raise ConfigError(f'{method.name} has no window descriptors for the matching stage '
+                              f'(pipeline {pipeline!r})')
         start = time.perf_counter()
         sides = self.sides(method, map_len, query_len)
-        results, _ = evaluate_method(method, *sides, GroundTruthSpec(run.spec.tolerance),
-                                     map_len, query_len, dataset=run.spec.name,
-                                     extra={'label': label}, k=self.top_k)
+        matching = self.config.matching if pipeline != 'plain' else None
+        results, gt = evaluate_method(method, *sides, GroundTruthSpec(run.spec.tolerance),
+                                      map_len, query_len, dataset=run.spec.name,
+                                      extra={'label': label}, k=self.top_k, matching=matching)
+        precision = {}
+        if matching is not None:
+            precision['r100p'] = results['precision']['recall_at_100_precision']
+        if pipeline == 'verified':
+            scores = self._verify(results, gt, sides, map_len, query_len)
+            results['extra']['verification'] = scores
+            precision['r100p_verified'] = scores['with_verification']['recall_at_100_precision']
+            precision['verified_queries'] = scores['verified_queries']
         seconds = time.perf_counter() - start
         if out is not None:
             write_results_json(out, results)
@@ -159,7 +178,27 @@ class DatasetBench:
             size = str(sides[0].descriptors.shape[1])
         return Cell('ok', recall=results['recall']['with_positive'], seconds=seconds,
                     map_entries=results['counts']['map_entries'],
-                    queries=results['counts']['queries'], size=size)
+                    queries=results['counts']['queries'], size=size, precision=precision)
+
+    def _verify(self, results: dict, gt, sides: tuple[Side, Side], map_len: int,
+                query_len: int) -> dict:
+        """Verify the ranking on the dataset's own frames (read again, only those claimed)."""
+        verify = self.config.verify
+        if verify.features == 'none' or not verify.enabled:
+            raise ConfigError('pipeline verified needs verify.enabled and local features '
+                              '(verify.features orb or sift)')
+        ds = self.run.spec
+        pairs = source_pairs(_positions(ds.map, ds), verify, window_frames(sides[0], map_len),
+                             results)
+        return verify_results(verify, self.config.node.accept_distance, results, gt,
+                              _positions(ds.query, ds), window_frames(sides[1], query_len),
+                              pairs)
+
+
+def _positions(path: str, ds) -> Iterator:
+    """The dataset's frames of one traverse, numbered by position in the range (0 = start)."""
+    for frame in frame_range(path, ds).open_frames():
+        yield frame._replace(index=frame.index - ds.start)
 
 
 def _lengths(m: MethodSpec, seq_len: int) -> tuple[int, int]:
@@ -172,7 +211,8 @@ def table_rows(spec: BenchSpec, bench: DatasetBench, out: Path) -> dict[str, Cel
     for m in spec.methods:
         LOG.info('%s: %s', bench.run.spec.name, m.label)
         cells[m.label] = bench.cell(method_config(m), _lengths(m, spec.config.vdna.seq_len),
-                                    m.max_places, out / f'{slug(m.label)}.json', m.label)
+                                    m.max_places, out / f'{slug(m.label)}.json', m.label,
+                                    m.pipeline)
     return cells
 
 
@@ -254,7 +294,7 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
         except VdnaPrError as err:
             _failed_dataset(spec, results, ds, err)
             continue
-        bench = DatasetBench(run, spec.top_k)
+        bench = DatasetBench(run, spec.top_k, spec.config)
         results['datasets'][ds.name] = _dataset_info(run)
         results['table'][ds.name] = table_rows(spec, bench,
                                                Path(spec.out_dir) / 'results' / slug(ds.name))

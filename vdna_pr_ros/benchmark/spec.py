@@ -16,11 +16,16 @@ Layout (every key but ``datasets`` and ``methods`` optional)::
     methods:
       - {label: GAP (single frame), method: gap, selection: '-1', map_len: 1, query_len: 1}
       - {label: VDNA exact EMD, method: vdna-emd, max_places: 250}
+      - {label: VDNA quantile + node pipeline, method: vdna-quantile, pipeline: verified}
       - {label: SeqVLAD_frozen, method: seqvlad-frozen, checkpoint: runs/seqvlad.pt,
          train: {map: ..., query: ..., stop: 1904}}   # trained first when the file is absent
     sequence_study: {methods: [VDNA quantile, SeqVLAD_calib], lengths: [[1, 5], [5, 1], ...]}
     layer_study: {methods: [vdna-quantile]}
 
+``pipeline`` (per method, default ``plain``): ``matched`` runs the node's matching stage (the
+``matching`` section: domain normalisation, sequence matching, acceptance) and adds recall at
+100 % precision; ``verified`` adds geometric verification (the ``verify`` section) and recall
+at 100 % precision with it, scored by the node's rule (``vdna-pr-eval --verify``).
 Relative paths are relative to the working directory. Map frame i and query frame i of a
 dataset show the same place; positives are within ``tolerance`` frames.
 """
@@ -38,6 +43,8 @@ from vdna_pr_ros.config import Config, config_from_dict
 from vdna_pr_ros.errors import ConfigError
 
 DEFAULT_LENGTHS = ((1, 5), (5, 1), (5, 5), (15, 15), (25, 25))
+#: What a method row runs after ranking (see the module docstring).
+PIPELINES = ('plain', 'matched', 'verified')
 #: Field annotations (strings under postponed evaluation) checked by type when parsing.
 _SCALARS = {'int': int, 'str': str, 'float': (int, float)}
 TOP_KEYS = {'shared', 'cache_dir', 'out_dir', 'top_k', 'datasets', 'methods', 'sequence_study',
@@ -85,6 +92,9 @@ class MethodSpec:
     #: Reported as not applicable above this many map windows (0 = no limit).
     max_places: int = 0
     train: TrainSpec | None = None
+    #: plain (ranking only), matched (+ the node's matching stage) or verified (+ geometric
+    #: verification).
+    pipeline: str = 'plain'
 
 
 @dataclass
@@ -144,6 +154,8 @@ def _method(data: Any, index: int) -> MethodSpec:
         data = {**data, 'train': _build(TrainSpec, data['train'], f'{where}.train')}
     spec = _build(MethodSpec, data, where)
     spec.selection = str(spec.selection)
+    if spec.pipeline not in PIPELINES:
+        raise ConfigError(f'{where}.pipeline {spec.pipeline!r} is not one of {list(PIPELINES)}')
     return spec
 
 

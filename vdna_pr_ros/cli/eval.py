@@ -19,8 +19,7 @@ from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, w
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
 from vdna_pr_ros.evaluation.precision import recall_at_precision
-from vdna_pr_ros.evaluation.verified import (evaluate_verification, format_verified,
-                                             sequence_paths)
+from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
@@ -32,9 +31,7 @@ from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
                                            method_meta, require_window, scratch_dir,
                                            traverse_windows)
-from vdna_pr_ros.verification import (
-    FeatureExtractor, map_claim_frames, MapFrames, query_claim_frames, QueryFrames, Verifier)
-from vdna_pr_ros.verification.offline import frames_features
+from vdna_pr_ros.verification import MapFrames
 
 
 def parser() -> argparse.ArgumentParser:
@@ -124,8 +121,8 @@ def command(args: argparse.Namespace) -> int:
                         'calibration': None if calib is None else calib.source},
             matching=cfg.matching, overwrite_map=True)
         if args.verify:
-            pairs = _source_pairs(map_spec.open_frames(), cfg, window_frames(sides[0], map_len),
-                                  results)
+            pairs = source_pairs(map_spec.open_frames(), cfg.verify,
+                                 window_frames(sides[0], map_len), results)
             _verify(cfg, results, gt, query_spec, window_frames(sides[1], query_len), pairs)
         return _report(args, results, (gt, *sides), gt)
 
@@ -199,51 +196,13 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
     return _report(args, results, None, gt)
 
 
-def _pairs_wanted(cfg) -> int | None:
-    """At most this many claimed pairs per candidate (None: all of them)."""
-    return cfg.verify.window_pairs or None
-
-
-def _source_pairs(frames, cfg, map_windows: np.ndarray, results: dict):
-    """``pairs_of(window, n, speed, depth)`` over a map source: the claimed frames' features."""
-    top = np.asarray(results['per_query']['top_k_indices'])[:, :cfg.verify.top_k]
-    speeds, depth = sequence_paths(results)
-    speeds = np.ones(top.shape) if speeds is None else speeds[:, :top.shape[1]]
-    depth = np.ones(len(top), np.int64) if depth is None else depth
-    wanted = set()
-    for q, row in enumerate(top):
-        for entry, speed in zip(row, speeds[q]):
-            if entry >= 0:
-                wanted.update(map_claim_frames(map_windows, int(entry), float(speed),
-                                               int(depth[q]), _pairs_wanted(cfg)))
-    wanted.discard(-1)
-    feats = frames_features(frames, FeatureExtractor.from_config(cfg.verify),
-                            np.array(sorted(wanted), np.int64))
-    # the window whose newest frame a frame is (one window per frame: the map's entries)
-    holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
-
-    def pairs_of(window: int, n: int, speed: float = 1.0, depth: int = 1) -> list:
-        claimed = map_claim_frames(map_windows, window, speed, depth, n)
-        return [(holder.get(f), feats.get(f)) for f in claimed]
-    return pairs_of
-
-
 def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs_of) -> None:
     """Add ``results['extra']['verification']`` (see evaluation.verified)."""
     if cfg.verify.features == 'none':
         raise ConfigError('--verify needs local features: --local-features orb or sift')
-    verifier = Verifier(cfg.verify)
-    _, depth = sequence_paths(results)
-    depth = np.ones(len(query_windows), np.int64) if depth is None else depth
-    claims = [query_claim_frames(query_windows, q, int(depth[q]), _pairs_wanted(cfg))
-              for q in range(len(query_windows))]
-    wanted = np.array(sorted({f for frames in claims for f in frames if f >= 0}), np.int64)
-    feats = frames_features(query_spec.open_frames(), verifier.extractor, wanted)
-
-    def query_of(q: int) -> QueryFrames:
-        return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])
-    results['extra']['verification'] = evaluate_verification(
-        verifier, results, gt, query_of, pairs_of, cfg.node.accept_distance)
+    results['extra']['verification'] = verify_results(
+        cfg.verify, cfg.node.accept_distance, results, gt, query_spec.open_frames(),
+        query_windows, pairs_of)
 
 
 def _report(args, results: dict, plot_inputs, gt) -> int:

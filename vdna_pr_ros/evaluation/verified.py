@@ -14,7 +14,7 @@ denominator is always the queries with a positive.
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, Iterable
 
 import numpy as np
 from tqdm import tqdm
@@ -22,7 +22,9 @@ from tqdm import tqdm
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.precision import recall_at_precision
 from vdna_pr_ros.verification import (
-    Intrinsics, MapPairs, QueryFrames, status_counts, Verifier)
+    FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
+    status_counts, Verifier)
+from vdna_pr_ros.verification.offline import frames_features
 
 
 #: ``pairs_of(entry, n, speed, depth)``: a candidate's claimed map frames (verification.window).
@@ -165,3 +167,59 @@ def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
         'features', 'max_features', 'max_side', 'ratio', 'mutual', 'ransac_px', 'min_inliers',
         'top_k', 'window_pairs')}
     return scores
+
+
+def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray,
+                 results: dict) -> ClaimedPairs:
+    """
+    ``pairs_of(window, n, speed, depth)`` over a map source (a frame iterable).
+
+    Only the frames some candidate claims (the first ``verify.top_k`` of every query, along
+    their paths) are read and described; ``map_windows`` (N, L) holds each map window's frame
+    numbers, one window per frame (the map a source gives).
+    """
+    top = np.asarray(results['per_query']['top_k_indices'])[:, :verify_cfg.top_k]
+    speeds, depth = sequence_paths(results)
+    speeds = np.ones(top.shape) if speeds is None else speeds[:, :top.shape[1]]
+    depth = np.ones(len(top), np.int64) if depth is None else depth
+    limit = verify_cfg.window_pairs or None
+    wanted = set()
+    for q, row in enumerate(top):
+        for entry, speed in zip(row, speeds[q]):
+            if entry >= 0:
+                wanted.update(map_claim_frames(map_windows, int(entry), float(speed),
+                                               int(depth[q]), limit))
+    wanted.discard(-1)
+    feats = frames_features(frames, FeatureExtractor.from_config(verify_cfg),
+                            np.array(sorted(wanted), np.int64))
+    # the window whose newest frame a frame is (one window per frame: the map's entries)
+    holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
+
+    def pairs_of(window: int, n: int, speed: float = 1.0, depth: int = 1) -> MapPairs:
+        claimed = map_claim_frames(map_windows, window, speed, depth, n)
+        return [(holder.get(f), feats.get(f)) for f in claimed]
+    return pairs_of
+
+
+def verify_results(verify_cfg, accept_distance: float, results: dict, gt: GroundTruth,
+                   query_frames: Iterable, query_windows: np.ndarray,
+                   pairs_of: ClaimedPairs, progress: bool = True) -> dict:
+    """
+    Verify an evaluation's ranking with the queries' claimed frames; return the scores.
+
+    ``query_frames``: the query source's frames (only the claimed ones are described);
+    ``query_windows`` (Q, L): each query window's frame numbers, in stream order.
+    """
+    verifier = Verifier(verify_cfg)
+    _, depth = sequence_paths(results)
+    depth = np.ones(len(query_windows), np.int64) if depth is None else depth
+    limit = verify_cfg.window_pairs or None
+    claims = [query_claim_frames(query_windows, q, int(depth[q]), limit)
+              for q in range(len(query_windows))]
+    wanted = np.array(sorted({f for frames in claims for f in frames if f >= 0}), np.int64)
+    feats = frames_features(query_frames, verifier.extractor, wanted, progress)
+
+    def query_of(q: int) -> QueryFrames:
+        return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])
+    return evaluate_verification(verifier, results, gt, query_of, pairs_of, accept_distance,
+                                 progress)

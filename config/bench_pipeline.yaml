@@ -1,0 +1,34 @@
+# The node's pipeline rows of config/bench_shared.yaml alone (a few minutes instead of an hour):
+#   vdna-pr-bench config/bench_pipeline.yaml
+# Each method once plain (ranking only), once with the matching stage (normalisation, sequence
+# matching, acceptance: recall at 100 % precision) and once with geometric verification too
+# (recall at 100 % precision by the node's rule). Nordland's 64x32 frames are not verifiable.
+shared: ../shared
+cache_dir: runs/bench/cache
+out_dir: runs/bench_pipeline
+top_k: 20
+backbone:
+  kind: onnx
+  weights: '{shared}/models/mobilenet_v2_1.0_224.onnx'
+  batch_size: 16
+vdna:
+  bins: 500
+  seq_len: 5
+datasets:
+  - name: Gardens Point
+    map: '{shared}/data/gardens_point/day_right'
+    query: '{shared}/data/gardens_point/day_left'
+    tolerance: 2
+  - name: Nordland
+    map: '{shared}/data/nordland_64x32/summer'
+    query: '{shared}/data/nordland_64x32/winter'
+    tolerance: 1
+    start: 1904
+methods:
+  - {label: VDNA quantile (all), method: vdna-quantile}
+  - {label: VDNA quantile (all) + matching, method: vdna-quantile, pipeline: matched}
+  - {label: VDNA quantile (all) + matching + verification, method: vdna-quantile,
+     pipeline: verified}
+  - {label: VDNA-PR_all, method: vdna-pr}
+  - {label: VDNA-PR_all + matching, method: vdna-pr, pipeline: matched}
+  - {label: VDNA-PR_all + matching + verification, method: vdna-pr, pipeline: verified}
