@@ -87,7 +87,7 @@ def main_table(spec: BenchSpec, results: dict) -> list[str]:
 
 
 def _percent(cell: Cell | None, key: str) -> str:
-    """A cell's precision figure in percent, ``-`` where its row did not measure it."""
+    """Return a cell's precision figure in percent, ``-`` where its row did not measure it."""
     value = cell.precision.get(key) if cell is not None and cell.status == 'ok' else None
     return '-' if value is None else f'{100 * value:.1f}'
 

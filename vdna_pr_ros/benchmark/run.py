@@ -36,8 +36,8 @@ from vdna_pr_ros.config import Config, DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, VdnaPrError
 from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, rank_windows,
                                              Side, window_frames, window_ids)
-from vdna_pr_ros.evaluation.verified import source_pairs, verify_results
 from vdna_pr_ros.evaluation.report import write_results_json
+from vdna_pr_ros.evaluation.verified import source_pairs, verify_results
 from vdna_pr_ros.methods import build_method, Method
 from vdna_pr_ros.pipeline.streaming import TraverseWindows
 from vdna_pr_ros.pipeline.traverse import windows_of
@@ -196,7 +196,7 @@ class DatasetBench:
 
 
 def _positions(path: str, ds) -> Iterator:
-    """The dataset's frames of one traverse, numbered by position in the range (0 = start)."""
+    """Yield the dataset's frames of one traverse, numbered from the range's start (0)."""
     for frame in frame_range(path, ds).open_frames():
         yield frame._replace(index=frame.index - ds.start)
 

@@ -21,9 +21,9 @@ from vdna_pr_ros.verification.window import (
     query_claim_frames, QueryFrames)
 
 __all__ = [
-    'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config',
-    'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames', 'MapFrames', 'MapPairs', 'NOT_AVAILABLE',
-    'NOT_VERIFIABLE', 'OFF',
-    'PairMemo', 'PairResult', 'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts', 'STATUSES',
-    'verify_pair', 'VERIFIED', 'Verifier',
+    'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics',
+    'intrinsics_from_config', 'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames',
+    'MapFrames', 'MapPairs', 'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult',
+    'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED',
+    'status_counts', 'STATUSES', 'verify_pair', 'VERIFIED', 'Verifier',
 ]

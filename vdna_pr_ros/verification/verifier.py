@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 import dataclasses
+import threading
 import time
 from typing import Callable, Sequence
 
@@ -34,7 +35,11 @@ def intrinsics_from_config(cfg) -> Intrinsics | None:
 
 
 class PairMemo:
-    """Outcomes of frame pairs, by (query frame key, map entry); the ``size`` most recent."""
+    """
+    Outcomes of frame pairs, by (query frame key, map entry); the ``size`` most recent.
+
+    Thread-safe: the node's verifier thread uses it while its worker may clear it.
+    """
 
     #: Outcomes that do not change when asked again (the others depend on what is stored).
     FINAL = (VERIFIED, REJECTED, NOT_VERIFIABLE)
@@ -43,24 +48,28 @@ class PairMemo:
         """Keep at most ``size`` outcomes."""
         self.size = max(1, int(size))
         self._items: OrderedDict[tuple[int, int], PairResult] = OrderedDict()
+        self._lock = threading.Lock()
 
     def get(self, key: tuple[int, int]) -> PairResult | None:
         """Return a copy of the outcome stored for ``key``, or None."""
-        found = self._items.get(key)
+        with self._lock:
+            found = self._items.get(key)
         return None if found is None else dataclasses.replace(found, time_ms=0.0)
 
     def put(self, key: tuple[int, int], result: PairResult) -> None:
         """Store ``result`` for ``key`` when it is final, dropping the oldest beyond ``size``."""
         if result.status not in self.FINAL:
             return
-        self._items[key] = dataclasses.replace(result)
-        self._items.move_to_end(key)
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[key] = dataclasses.replace(result)
+            self._items.move_to_end(key)
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
 
     def clear(self) -> None:
         """Forget every outcome (frame keys were reused, e.g. stamps went backwards)."""
-        self._items.clear()
+        with self._lock:
+            self._items.clear()
 
     def __len__(self) -> int:
         """Return the number of outcomes kept."""

@@ -24,6 +24,7 @@ holds its frame ``j``) and their stored features.
 from __future__ import annotations
 
 from collections import OrderedDict
+import threading
 from typing import Any, Sequence
 
 import numpy as np
@@ -82,32 +83,40 @@ def query_claim_frames(windows: np.ndarray, q: int, depth: int,
 def map_claim_frames(windows: np.ndarray, entry: int, speed: float, depth: int,
                      n: int | None = None) -> list[int]:
     """Frame numbers of a candidate's claimed map frames (``windows`` (N, L): map windows)."""
-    return [int(windows[w, -1 - j]) for w, j in path_frames(entry, speed, windows.shape[1],
-                                                              depth, n) if w < len(windows)]
+    claimed = path_frames(entry, speed, windows.shape[1], depth, n)
+    return [int(windows[w, -1 - j]) for w, j in claimed if w < len(windows)]
 
 
 class FeatureCache:
-    """Local features by frame key (a stamp), the ``size`` most recently stored."""
+    """
+    Local features by frame key (a stamp), the ``size`` most recently stored.
+
+    Thread-safe: the node's verifier thread fills it while its worker may clear it.
+    """
 
     def __init__(self, size: int = 16) -> None:
         """Keep at most ``size`` frames."""
         self.size = max(1, int(size))
         self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
+        self._lock = threading.Lock()
 
     def get(self, key: int) -> LocalFeatures | None:
         """Return the features stored for ``key``, or None."""
-        return self._items.get(int(key))
+        with self._lock:
+            return self._items.get(int(key))
 
     def clear(self) -> None:
         """Forget every frame (frame keys were reused, e.g. stamps went backwards)."""
-        self._items.clear()
+        with self._lock:
+            self._items.clear()
 
     def put(self, key: int, features: LocalFeatures) -> None:
         """Store ``features`` for ``key``, dropping the oldest beyond ``size``."""
-        self._items[int(key)] = features
-        self._items.move_to_end(int(key))
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
+        with self._lock:
+            self._items[int(key)] = features
+            self._items.move_to_end(int(key))
+            while len(self._items) > self.size:
+                self._items.popitem(last=False)
 
 
 class QueryFrames:
@@ -127,7 +136,8 @@ class QueryFrames:
 
     @classmethod
     def single(cls, features: LocalFeatures, key: int | None = None) -> 'QueryFrames':
-        """One frame whose features are known (newest-frame-only verification).
+        """
+        Wrap one frame whose features are known (newest-frame-only verification).
 
         Without a ``key`` its pairs are not remembered (:class:`~.verifier.PairMemo`).
         """
@@ -138,12 +148,13 @@ class QueryFrames:
         return len(self.frames)
 
     def key(self, k: int) -> int | None:
-        """Return the key (stamp or frame number) of the frame ``k`` before the newest."""
+        """Return the stamp or frame number of frame ``k`` before the newest (None: unknown)."""
         key = self.frames[k][0]
         return None if key is None else int(key)
 
     def features(self, k: int) -> LocalFeatures | None:
-        """Return the features of the frame ``k`` before the newest (extracted once).
+        """
+        Return the features of the frame ``k`` before the newest (extracted once).
 
         None when the frame is not at hand (its pairs are then ``not_available``).
         """
@@ -168,7 +179,7 @@ class MapFrames:
         self._order = self._newest = np.zeros(0, np.int64)
 
     def frame_entry(self, window: int, j: int) -> int | None:
-        """The entry whose newest frame is frame ``j`` before ``window``'s newest, or None."""
+        """Return the entry whose newest frame is frame ``j`` before ``window``'s, or None."""
         stamps = self.db.stamps_ns
         if not 0 <= window < len(stamps) or j >= stamps.shape[1]:
             return None
