@@ -224,10 +224,13 @@ class VprNode(Node):
         self._verify_slot = LatestSlot()
         # the frames of the current window (RGB kept by reference) and, on the verifier's
         # thread, their local features: consecutive windows share L - 1 frames
-        # the frames a candidate can claim: the window's and its sequence's (D + L - 1)
-        claimable = self.pipeline.cfg.vdna.seq_len + self.pipeline.cfg.matching.sequence_length
-        self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=claimable)
-        self._query_features = FeatureCache(claimable + self.pipeline.cfg.vdna.seq_len)
+        # Images are kept for the window's frames only; a candidate also claims the frames of
+        # its sequence's earlier windows (up to D + L - 1), whose features stay cached: each
+        # window's newest frame is described when that window is verified.
+        seq_len = self.pipeline.cfg.vdna.seq_len
+        self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=seq_len)
+        self._query_features = FeatureCache(self.pipeline.cfg.matching.sequence_length
+                                            + 2 * seq_len)
         self._intrinsics: Intrinsics | None = None
         self._verifier_thread = None
         if self.pipeline.verifier is not None:
