@@ -248,7 +248,7 @@ class LivePipeline:
         self._sequence_windows.clear()
 
     def _claimed_stamps(self, depth: int) -> list[int]:
-        """Stamps of the claimed query frames of a sequence ``depth`` windows deep."""
+        """Return the stamps of the claimed query frames of a sequence ``depth`` windows deep."""
         history = self._sequence_windows
         return [int(history[s][-1 - j]) for s, j in
                 claimed_frames(self.cfg.vdna.seq_len, min(max(depth, 1), len(history)))]

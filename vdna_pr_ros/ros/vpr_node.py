@@ -222,11 +222,10 @@ class VprNode(Node):
             self._encoder_thread = threading.Thread(target=self._encode_work,
                                                     name='vpr_backbone', daemon=True)
         self._verify_slot = LatestSlot()
-        # the frames of the current window (RGB kept by reference) and, on the verifier's
-        # thread, their local features: consecutive windows share L - 1 frames
-        # Images are kept for the window's frames only; a candidate also claims the frames of
-        # its sequence's earlier windows (up to D + L - 1), whose features stay cached: each
-        # window's newest frame is described when that window is verified.
+        # The window's images (RGB kept by reference) and, on the verifier's thread, the local
+        # features of the claimed frames: a candidate also claims its sequence's earlier
+        # windows (up to D + L - 1 frames), whose images are gone but whose features stay
+        # cached (each window's newest frame is described when that window is verified).
         seq_len = self.pipeline.cfg.vdna.seq_len
         self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=seq_len)
         self._query_features = FeatureCache(self.pipeline.cfg.matching.sequence_length
