@@ -1,8 +1,9 @@
-# The node's pipeline rows of config/bench_shared.yaml alone (a few minutes instead of an hour):
-#   vdna-pr-bench config/bench_pipeline.yaml
+# The node's pipeline rows of config/bench_shared.yaml alone (minutes instead of an hour):
+#   vdna-pr-bench config/bench_pipeline.yaml --no-studies
 # Each method once plain (ranking only), once with the matching stage (normalisation, sequence
-# matching, acceptance: recall at 100 % precision) and once with geometric verification too
-# (recall at 100 % precision by the node's rule). Nordland's 64x32 frames are not verifiable.
+# matching, acceptance: recall at 100 % precision) and, for all neurons, once with geometric
+# verification too (recall at 100 % precision by the node's rule); the quantile code and the
+# shipped encoder E on the same neuron selections. Nordland's 64x32 frames are not verifiable.
 shared: ../shared
 cache_dir: runs/bench/cache
 out_dir: runs/bench_pipeline
@@ -32,3 +33,16 @@ methods:
   - {label: VDNA-PR_all, method: vdna-pr}
   - {label: VDNA-PR_all + matching, method: vdna-pr, pipeline: matched}
   - {label: VDNA-PR_all + matching + verification, method: vdna-pr, pipeline: verified}
+  - {label: VDNA quantile (last layer), method: vdna-quantile, selection: '-1'}
+  - {label: VDNA quantile (last layer) + matching, method: vdna-quantile, selection: '-1',
+     pipeline: matched}
+  - {label: VDNA-PR (last layer), method: vdna-pr, selection: '-1'}
+  - {label: VDNA-PR (last layer) + matching, method: vdna-pr, selection: '-1',
+     pipeline: matched}
+  - {label: VDNA quantile (last 3 layers), method: vdna-quantile, selection: '-3:-1'}
+  - {label: VDNA quantile (last 3 layers) + matching, method: vdna-quantile, selection: '-3:-1',
+     pipeline: matched}
+  - {label: VDNA-PR (last 3 layers), method: vdna-pr, selection: '-3:-1'}
+  - {label: VDNA-PR (last 3 layers) + matching, method: vdna-pr, selection: '-3:-1',
+     pipeline: matched}
+  - {label: VDNA-PR_W, method: vdna-pr-w}
