@@ -168,6 +168,11 @@ def test_shared_bench_config_is_valid():
     assert [d.name for d in spec.datasets] == ['Gardens Point', 'Nordland']
     assert spec.datasets[1].start == 1904 and spec.datasets[0].tolerance == 2
     assert spec.config.backbone.weights == '/somewhere/models/mobilenet_v2_1.0_224.onnx'
+    assert {m.pipeline for m in spec.methods} == {'plain', 'verified'}
+    pipeline = load_bench(Path(__file__).resolve().parents[1] / 'config' / 'bench_pipeline.yaml',
+                          shared='/somewhere')
+    assert [d.name for d in pipeline.datasets] == [d.name for d in spec.datasets]
+    assert {m.pipeline for m in pipeline.methods} == {'plain', 'matched', 'verified'}
 
 
 def test_dataset_that_cannot_be_read_gives_na_rows(tmp_path):
