@@ -185,3 +185,22 @@ def test_pair_outcomes_are_remembered_but_not_missing_features():
     verifier.memo.clear()
     verifier.verify_newest(ex.extract(scene), [3], lambda entry: stored[0][1], budget_ms=0)
     assert len(verifier.memo) == 0
+
+
+def test_claims_keep_their_positions_when_map_and_query_windows_differ():
+    # a query of L = 4 claims 6 frames at depth 3; a map of L = 2 holds only frames j < 2 of
+    # each path window: the others are missing, position by position (never shifted)
+    windows = np.arange(20)[:, None] + np.arange(2)[None, :]  # map window i = frames i, i + 1
+    claimed = map_claim_frames(windows, 10, 0.5, 3, query_len=4)
+    assert claimed == [11, 10, -1, -1, -1, -1]
+    queries = np.arange(20)[:, None] + np.arange(4)[None, :]
+    assert len(query_claim_frames(queries, 10, 3)) == len(claimed)
+    # a query of L = 2 against a map of L = 4: the path's windows pair the older query frames
+    long_windows = np.arange(20)[:, None] + np.arange(4)[None, :]
+    assert map_claim_frames(long_windows, 10, 0.5, 3, query_len=2) == [13, 12, 12, 11]
+    seq_len, n = 2, 12
+    db = MapDatabase(4, seq_len)
+    stamps = np.arange(n)[:, None] + np.arange(-seq_len + 1, 1)[None, :] + 100
+    db.extend(np.zeros((n, 4), np.float32), stamps, source='a')
+    held = [e for e, _ in MapFrames(db).pairs(10, 100, speed=1.0, depth=3, query_len=4)]
+    assert held == [10, 9, None, None, None, None]

@@ -189,7 +189,7 @@ class DatasetBench:
                               '(verify.features orb or sift)')
         ds = self.run.spec
         pairs = source_pairs(_positions(ds.map, ds), verify, window_frames(sides[0], map_len),
-                             results)
+                             results, query_len)
         return verify_results(verify, self.config.node.accept_distance, results, gt,
                               _positions(ds.query, ds), window_frames(sides[1], query_len),
                               pairs)

@@ -122,7 +122,7 @@ def command(args: argparse.Namespace) -> int:
             matching=cfg.matching, overwrite_map=True)
         if args.verify:
             pairs = source_pairs(map_spec.open_frames(), cfg.verify,
-                                 window_frames(sides[0], map_len), results)
+                                 window_frames(sides[0], map_len), results, query_len)
             _verify(cfg, results, gt, query_spec, window_frames(sides[1], query_len), pairs)
         return _report(args, results, (gt, *sides), gt)
 
@@ -192,7 +192,10 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
             raise ConfigError(f'--verify: the map {args.map} holds no local features; rebuild '
                               'it with vdna-pr-map (local features are on by default)')
         cfg.verify.features = db.local_features.info['kind']
-        _verify(cfg, results, gt, query_spec, query.window_frames, MapFrames(db).pairs)
+        frames = MapFrames(db)
+        _verify(cfg, results, gt, query_spec, query.window_frames,
+                lambda entry, n, speed=1.0, depth=1: frames.pairs(entry, n, speed, depth,
+                                                                  query_len))
     return _report(args, results, None, gt)
 
 

@@ -169,14 +169,15 @@ def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
     return scores
 
 
-def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray,
-                 results: dict) -> ClaimedPairs:
+def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results: dict,
+                 query_len: int | None = None) -> ClaimedPairs:
     """
     ``pairs_of(window, n, speed, depth)`` over a map source (a frame iterable).
 
     Only the frames some candidate claims (the first ``verify.top_k`` of every query, along
     their paths) are read and described; ``map_windows`` (N, L) holds each map window's frame
-    numbers, one window per frame (the map a source gives).
+    numbers, one window per frame (the map a source gives); ``query_len``: the query windows'
+    length (default the map's).
     """
     top = np.asarray(results['per_query']['top_k_indices'])[:, :verify_cfg.top_k]
     speeds, depth = sequence_paths(results)
@@ -188,7 +189,7 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray,
         for entry, speed in zip(row, speeds[q]):
             if entry >= 0:
                 wanted.update(map_claim_frames(map_windows, int(entry), float(speed),
-                                               int(depth[q]), limit))
+                                               int(depth[q]), limit, query_len))
     wanted.discard(-1)
     feats = frames_features(frames, FeatureExtractor.from_config(verify_cfg),
                             np.array(sorted(wanted), np.int64))
@@ -196,7 +197,7 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray,
     holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
 
     def pairs_of(window: int, n: int, speed: float = 1.0, depth: int = 1) -> MapPairs:
-        claimed = map_claim_frames(map_windows, window, speed, depth, n)
+        claimed = map_claim_frames(map_windows, window, speed, depth, n, query_len)
         return [(holder.get(f), feats.get(f)) for f in claimed]
     return pairs_of
 

@@ -406,7 +406,7 @@ class LivePipeline:
             self._map_frames = MapFrames(db)
         pairs = self.cfg.verify.window_pairs or len(result.claimed_stamps) or db.seq_len
         return [self._map_frames.pairs(c['entry'], pairs, float(c.get('speed', 1.0)),
-                                       max(1, result.depth))
+                                       max(1, result.depth), self.cfg.vdna.seq_len)
                 if c['origin'] != 'store' and c['entry'] < len(db) else []
                 for c in candidates[:self.cfg.verify.top_k]]
 

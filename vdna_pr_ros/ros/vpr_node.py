@@ -113,6 +113,8 @@ class VerifyJob:
     #: and each candidate's claimed map frames.
     frames: list
     pairs: list
+    #: The node's frame-key generation when the job was made (see VprNode._forget_frames).
+    generation: int = 0
 
 
 class RateLimitedLog:
@@ -231,6 +233,7 @@ class VprNode(Node):
         self._query_features = FeatureCache(self.pipeline.cfg.matching.sequence_length
                                             + 2 * seq_len)
         self._intrinsics: Intrinsics | None = None
+        self._generation = 0  # bumped when stamps go backwards (frame keys are reused)
         self._verifier_thread = None
         if self.pipeline.verifier is not None:
             self._verifier_thread = threading.Thread(target=self._verify_work,
@@ -374,7 +377,10 @@ class VprNode(Node):
             self.log.warn('camera_info', 'camera_info without a focal length (K[0], K[4] <= 0) '
                           'ignored: no relative poses until a calibrated one arrives')
             return
-        self._intrinsics = Intrinsics(*values)
+        intrinsics = Intrinsics(*values)
+        if intrinsics != self._intrinsics and self.pipeline.verifier is not None:
+            self.pipeline.verifier.memo.clear()  # outcomes kept so far used other intrinsics
+        self._intrinsics = intrinsics
 
     def _on_odom(self, msg: Any) -> None:
         with self._odom_lock:
@@ -475,12 +481,13 @@ class VprNode(Node):
         with self._lock:
             pairs = self.pipeline.candidate_pairs(result)
         old = self._verify_slot.swap(VerifyJob(item, result, map_info, thumb, timer, frames,
-                                               pairs))
+                                               pairs, self._generation))
         if old is not None:
             self._publish_unverified(old)
 
     def _forget_frames(self) -> None:
         """Drop the query frames' features and pair outcomes, which are keyed by stamp."""
+        self._generation += 1
         self._query_features.clear()
         if self.pipeline.verifier is not None:
             self.pipeline.verifier.memo.clear()
@@ -492,6 +499,7 @@ class VprNode(Node):
             candidate['verification'] = dict(skipped)
         if job.result.added_entry is not None:
             query = self.pipeline.verifier.extractor.extract(job.item.rgb)
+            self._query_features.put(job.item.stamp_ns, query)
             with self._lock:
                 self.pipeline.attach_features(job.result.added_entry, query)
         with self.stats.lock:
@@ -526,6 +534,17 @@ class VprNode(Node):
         with self.stats.lock:
             self.stats.verified += int(verified)
         self._publish(job.item, job.result, job.map_info, job.thumb, job.timer)
+        if job.generation != self._generation:
+            self._forget_frames()  # the stamps went backwards while this window was verified
+            return
+        # Describe the window's frames while their images are held (after publishing: no
+        # latency for this window). Later windows claim them too, when the images are gone;
+        # frames of windows the verifier skipped would otherwise stay undescribed.
+        try:
+            for k in range(min(len(query), self.cfg.vdna.seq_len)):
+                query.features(k)
+        except Exception as err:  # the window is out; later windows report not_available
+            self.log.warn('verify', f'describing frames failed: {type(err).__name__}: {err}')
 
     def _publish(self, item: Inbound, result: Result, map_info: dict,
                  thumb: np.ndarray | None, timer: StageTimer) -> None:

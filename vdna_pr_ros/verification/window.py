@@ -53,9 +53,12 @@ def path_frames(entry: int, speed: float, seq_len: int, depth: int,
     """
     ``(map window, j)`` paired with the claimed query frames ``k = 0, 1, ...`` of a candidate.
 
-    The query window ``s`` back was matched to map window ``round(entry - speed * s)`` (the
-    sequence's straight path, rounded as the matcher rounds it); its frame ``j`` pairs with
-    that window's frame ``j``. Windows before the map's first are left out (the list stops).
+    ``seq_len`` is the query's window length (the claims are the query frames'). The query
+    window ``s`` back was matched to map window ``round(entry - speed * s)`` (the sequence's
+    straight path, rounded as the matcher rounds it); its frame ``j`` pairs with that
+    window's frame ``j``, which a shorter map window does not have (the caller reports it
+    missing, keeping the positions). Windows before the map's first are left out (the list
+    stops: a prefix of the claims).
     """
     out = []
     for s, j in claimed_frames(seq_len, depth, n):
@@ -81,10 +84,16 @@ def query_claim_frames(windows: np.ndarray, q: int, depth: int,
 
 
 def map_claim_frames(windows: np.ndarray, entry: int, speed: float, depth: int,
-                     n: int | None = None) -> list[int]:
-    """Frame numbers of a candidate's claimed map frames (``windows`` (N, L): map windows)."""
-    claimed = path_frames(entry, speed, windows.shape[1], depth, n)
-    return [int(windows[w, -1 - j]) for w, j in claimed if w < len(windows)]
+                     n: int | None = None, query_len: int | None = None) -> list[int]:
+    """
+    Frame numbers of a candidate's claimed map frames, position by position (-1: none).
+
+    ``windows`` (N, L): the map windows' frame numbers; ``query_len``: the query's window
+    length (default: the map's).
+    """
+    rows, length = windows.shape
+    claimed = path_frames(entry, speed, query_len or length, depth, n)
+    return [int(windows[w, -1 - j]) if w < rows and j < length else -1 for w, j in claimed]
 
 
 class FeatureCache:
@@ -195,16 +204,18 @@ class MapFrames:
         return [self.frame_entry(entry, k)
                 for k in range(min(pairs, self.db.stamps_ns.shape[1]))]
 
-    def pairs(self, entry: int, pairs: int, speed: float = 1.0, depth: int = 1) -> MapPairs:
+    def pairs(self, entry: int, pairs: int, speed: float = 1.0, depth: int = 1,
+              query_len: int | None = None) -> MapPairs:
         """
         ``(entry holding the frame, its features)`` for a candidate's claimed map frames.
 
-        At most ``pairs``, newest first, along the candidate's path (:func:`path_frames`);
-        with ``depth`` 1 they are the entry's own window frames.
+        At most ``pairs``, newest first, along the candidate's path (:func:`path_frames`;
+        ``query_len``: the query's window length, default the map's); with ``depth`` 1 they
+        are the entry's own window frames.
         """
         store = self.db.local_features
         out = []
-        for window, j in path_frames(entry, speed, self.db.seq_len, depth, pairs):
+        for window, j in path_frames(entry, speed, query_len or self.db.seq_len, depth, pairs):
             held = self.frame_entry(window, j)
             feats = store.get(held) if store is not None and held is not None \
                 and held < len(store) else None
