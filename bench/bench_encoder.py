@@ -28,10 +28,14 @@ import time
 import numpy as np
 import torch
 
-from vdna_pr_ros.backbones.dinov2 import Dinov2Backbone, make_random_dinov2_checkpoint
-from vdna_pr_ros.config import EncoderConfig
-from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
-from vdna_pr_ros.encoder.model import NeuronEncoder
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.backbones.dinov2 import (  # noqa: E402
+    Dinov2Backbone, make_random_dinov2_checkpoint)
+from vdna_pr_ros.config import EncoderConfig  # noqa: E402
+from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint  # noqa: E402
+from vdna_pr_ros.encoder.model import NeuronEncoder  # noqa: E402
 
 VIT_B_NEURONS = 12 * 768
 MOBILENET_NEURONS = 9344

@@ -22,9 +22,12 @@ import time
 
 import numpy as np
 
-from vdna_pr_ros.config import MatchingConfig
-from vdna_pr_ros.maps.search import SearchIndex
-from vdna_pr_ros.matching.stream import map_statistics, MatchingStream
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.config import MatchingConfig  # noqa: E402
+from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402
+from vdna_pr_ros.matching.stream import map_statistics, MatchingStream  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -24,11 +24,15 @@ import time
 import numpy as np
 import torch
 
-from vdna_pr_ros.backbones import build_backbone
-from vdna_pr_ros.backbones.dinov2 import Dinov2Backbone, make_random_dinov2_checkpoint
-from vdna_pr_ros.vdna.calibration import calibrate
-from vdna_pr_ros.vdna.histogram import Binner, histc_reference
-from vdna_pr_ros.vdna.window import SlidingWindow
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.backbones import build_backbone  # noqa: E402
+from vdna_pr_ros.backbones.dinov2 import (  # noqa: E402
+    Dinov2Backbone, make_random_dinov2_checkpoint)
+from vdna_pr_ros.vdna.calibration import calibrate  # noqa: E402
+from vdna_pr_ros.vdna.histogram import Binner, histc_reference  # noqa: E402
+from vdna_pr_ros.vdna.window import SlidingWindow  # noqa: E402
 
 
 def _median_ms(fn, repeats: int) -> float:

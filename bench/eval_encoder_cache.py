@@ -19,13 +19,16 @@ import sys
 import numpy as np
 import torch
 
-from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
-from vdna_pr_ros.encoder.model import code_descriptor
-from vdna_pr_ros.pipeline.features import TraverseFeatures
-from vdna_pr_ros.training.data import split_at_name
-from vdna_pr_ros.training.windows import make_windows
-from vdna_pr_ros.vdna.histogram import normalise
-from vdna_pr_ros.vdna.quantiles import quantile_codes_from_counts
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint  # noqa: E402
+from vdna_pr_ros.encoder.model import code_descriptor  # noqa: E402
+from vdna_pr_ros.pipeline.features import TraverseFeatures  # noqa: E402
+from vdna_pr_ros.training.data import split_at_name  # noqa: E402
+from vdna_pr_ros.training.windows import make_windows  # noqa: E402
+from vdna_pr_ros.vdna.histogram import normalise  # noqa: E402
+from vdna_pr_ros.vdna.quantiles import quantile_codes_from_counts  # noqa: E402
 
 
 def _recall(db: torch.Tensor, queries: torch.Tensor, p: float = 2.0) -> tuple[float, float]:

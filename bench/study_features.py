@@ -20,10 +20,13 @@ import time
 
 import numpy as np
 
-from vdna_pr_ros.backbones import build_backbone
-from vdna_pr_ros.benchmark.data import method_config, prepare_dataset
-from vdna_pr_ros.benchmark.spec import DatasetSpec, load_bench, MethodSpec
-from vdna_pr_ros.methods import build_method
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.backbones import build_backbone  # noqa: E402
+from vdna_pr_ros.benchmark.data import method_config, prepare_dataset  # noqa: E402
+from vdna_pr_ros.benchmark.spec import DatasetSpec, load_bench, MethodSpec  # noqa: E402
+from vdna_pr_ros.methods import build_method  # noqa: E402
 
 #: The study pairs: Gardens Point (evaluation only), the Nordland validation part (choosing
 #: defaults) and a calibration pair from the Nordland training part (choosing thresholds).

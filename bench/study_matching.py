@@ -21,13 +21,16 @@ import time
 
 import numpy as np
 
-from vdna_pr_ros.config import MatchingConfig
-from vdna_pr_ros.evaluation.precision import precision_summary
-from vdna_pr_ros.maps.search import SearchIndex
-from vdna_pr_ros.matching.acceptance import Acceptor
-from vdna_pr_ros.matching.normalisation import DomainStats
-from vdna_pr_ros.matching.sequence import SequenceMatcher, speed_ratios
-from vdna_pr_ros.matching.stream import map_statistics, MatchingStream
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
+
+from vdna_pr_ros.config import MatchingConfig  # noqa: E402
+from vdna_pr_ros.evaluation.precision import precision_summary  # noqa: E402
+from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402
+from vdna_pr_ros.matching.acceptance import Acceptor  # noqa: E402
+from vdna_pr_ros.matching.normalisation import DomainStats  # noqa: E402
+from vdna_pr_ros.matching.sequence import SequenceMatcher, speed_ratios  # noqa: E402
+from vdna_pr_ros.matching.stream import map_statistics, MatchingStream  # noqa: E402
 
 TOLERANCE = {'gp': 2, 'nordland_val': 1, 'nordland_cal': 1}
 SPEEDS = {'1': (1.0, 1.0, 1), '0.8-1.25': (0.8, 1.25, 5), '0.5-2': (0.5, 2.0, 9)}
