@@ -67,12 +67,17 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
             'time_ms': times, 'statuses': counts}
 
 
-def sequence_paths(results: dict) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Return the results' per-candidate path speeds (Q, k) and depths (Q,), or Nones."""
+def sequence_paths(results: dict) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Return the results' per-candidate path speeds (Q, k) and depths (Q,).
+
+    Results without a matching stage have none: speed 1 and depth 1 (the window's own pairs).
+    """
     per = (results.get('precision') or {}).get('per_query') or {}
-    if 'speeds' not in per or 'depth' not in per:
-        return None, None
-    return np.asarray(per['speeds'], np.float64), np.asarray(per['depth'], np.int64)
+    if 'speeds' in per and 'depth' in per:
+        return np.asarray(per['speeds'], np.float64), np.asarray(per['depth'], np.int64)
+    shape = np.shape(results['per_query']['top_k_indices'])
+    return np.ones(shape), np.ones(shape[0], np.int64)
 
 
 def _operating(retrieved: np.ndarray, ok: np.ndarray, n_pos: int) -> dict:
@@ -181,8 +186,6 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results:
     """
     top = np.asarray(results['per_query']['top_k_indices'])[:, :verify_cfg.top_k]
     speeds, depth = sequence_paths(results)
-    speeds = np.ones(top.shape) if speeds is None else speeds[:, :top.shape[1]]
-    depth = np.ones(len(top), np.int64) if depth is None else depth
     limit = verify_cfg.window_pairs or None
     wanted = set()
     for q, row in enumerate(top):
@@ -213,7 +216,6 @@ def verify_results(verify_cfg, accept_distance: float, results: dict, gt: Ground
     """
     verifier = Verifier(verify_cfg)
     _, depth = sequence_paths(results)
-    depth = np.ones(len(query_windows), np.int64) if depth is None else depth
     limit = verify_cfg.window_pairs or None
     claims = [query_claim_frames(query_windows, q, int(depth[q]), limit)
               for q in range(len(query_windows))]

@@ -312,7 +312,8 @@ class LivePipeline:
         timer.lap('add')
         return Result(int(stamp_ns), window_stamps, candidates, searched, added, timer.stages,
                       decision, depth, self._accept(decision, candidates), self._last_added,
-                      claimed_stamps=self._claimed_stamps(depth))
+                      claimed_stamps=(self._claimed_stamps(depth)
+                                      if self.verifier is not None else []))
 
     def _accept(self, decision: Decision | None, candidates: list[dict]) -> bool:
         """Return the matching decision, gated (when set) by the single-window distance."""

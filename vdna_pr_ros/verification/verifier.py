@@ -135,18 +135,18 @@ class Verifier:
     def _candidate(self, query: QueryFrames, pairs: MapPairs, k_query: Intrinsics | None,
                    k_map: Intrinsics | None, deadline: float | None) -> PairResult:
         best = PairResult(NOT_AVAILABLE)
-        for k, (held, cand) in enumerate(pairs[:len(query)]):
+        for k, (held, cand) in enumerate(pairs):  # verify() cut them to the query's frames
             if k and deadline is not None and time.perf_counter() >= deadline:
                 break
-            key = (query.key(k), int(held)) \
-                if held is not None and query.key(k) is not None else None
+            query_key = query.key(k)
+            key = (query_key, int(held)) if held is not None and query_key is not None else None
             result = self.memo.get(key) if key is not None else None
             if result is None:
                 result = self._pair(query.features(k) if cand is not None else None, cand,
                                     k_query, k_map)
                 if key is not None:
                     self.memo.put(key, result)
-            result.frame_offset, result.map_entry, result.query_key = k, held, query.key(k)
+            result.frame_offset, result.map_entry, result.query_key = k, held, query_key
             if result.verified:
                 return result
             if _rank(result) > _rank(best):
