@@ -23,6 +23,9 @@ from vdna_pr_ros.pipeline.streaming import StreamingDescriber
 from vdna_pr_ros.ros import messages
 from vdna_pr_ros.ros.replay import read_bag_images
 from vdna_pr_ros.vdna.calibration import calibrate
+from vdna_pr_ros.vdna.histogram import Binner
+from vdna_pr_ros.vdna.incremental import IncrementalQuantiles, IndexBinner
+from vdna_pr_ros.vdna.quantiles import quantile_codes_from_counts
 
 SEQ = 4
 
@@ -174,3 +177,28 @@ def test_compiled_query_normalisation_is_bit_identical(monkeypatch, name, memory
         assert ref.dtype == mine.dtype == np.float32 and ref.shape == mine.shape == (1, 50)
         assert np.array_equal(ref, mine)
     assert np.array_equal(compiled.running.mean, numpy_path.running.mean)
+
+
+def test_sparse_frames_count_every_activation_once(encoder):
+    # ReLU-like activations: half of them exactly 0, so the hot bins carry much of the mass
+    calib = encoder.calibration
+    rng = np.random.default_rng(5)
+    frames = [[torch.relu(torch.from_numpy(rng.standard_normal((1, n, 7 + 3 * i))
+                                           .astype(np.float32)))
+               for i, n in enumerate(calib.neurons_per_layer)] for _ in range(6)]
+    binner, dense = IndexBinner(calib), Binner(calib)
+    state = IncrementalQuantiles(calib, 3, 4)
+    for t, layers in enumerate(frames):
+        sparse = binner.bin_frame(layers)
+        counts = dense.bin_batch(layers)[0].numpy().astype(np.int64)
+        rows = np.repeat(np.arange(calib.n_neurons), np.diff(sparse.offsets))
+        rebuilt = np.zeros_like(counts)
+        np.add.at(rebuilt, (rows, sparse.indices), 1)
+        rebuilt[np.arange(calib.n_neurons), sparse.hot] += sparse.hot_counts
+        np.testing.assert_array_equal(rebuilt, counts)
+        assert sparse.hot_counts.sum() > 0.4 * counts.sum()
+        state.push(sparse)
+        if t >= 2:
+            window = sum(torch.from_numpy(dense.bin_batch(f)[0].numpy().astype(np.int64))
+                         for f in frames[t - 2:t + 1])
+            assert torch.equal(state.codes(), quantile_codes_from_counts(window[None], 4)[0])

@@ -3,11 +3,12 @@ The node's fast path for ``vdna-quantile``: same descriptors, a fraction of the 
 
 :class:`IncrementalDescriber` has :class:`~vdna_pr_ros.pipeline.streaming.StreamingDescriber`'s
 interface (``encode`` / ``push_encoded`` / ``push`` / ``reset``, the ``window`` bookkeeping of
-stamps, gaps and resets) but keeps the window as per-activation bin indices with incremental
-sums (:mod:`vdna_pr_ros.vdna.incremental`) instead of dense per-frame counts, so binning,
-window and descriptor touch ~0.7 M activations per MobileNetV2 frame instead of ~5 M counts
-three times. The codes are bit-identical to the reference path's; :func:`make_describer`
-picks this path where it applies (``node.incremental_window``) and the reference otherwise.
+stamps, gaps and resets) but keeps each frame sparse (per neuron a hot-bin count plus the bin
+of every other activation) with incremental window sums (:mod:`vdna_pr_ros.vdna.incremental`)
+instead of dense per-frame counts, so the window moves ~0.27 M activations per MobileNetV2
+frame instead of ~5 M counts three times. The codes are bit-identical to the reference
+path's; :func:`make_describer` picks this path where it applies (``node.incremental_window``)
+and the reference otherwise.
 """
 
 from __future__ import annotations

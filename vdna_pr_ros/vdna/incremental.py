@@ -5,12 +5,14 @@ The reference path (:class:`~vdna_pr_ros.vdna.histogram.Binner` ->
 :class:`~vdna_pr_ros.vdna.window.SlidingWindow` -> :func:`quantile_codes_from_counts`) writes
 a dense ``(neurons, bins)`` count array per frame, adds and subtracts it into the window sum
 and then scans every bin of the sum: three passes over ~5 M integers per frame for MobileNetV2
-at 500 bins, although a frame only holds ~0.7 M activations. Here a frame is kept as the bin
-index of each activation, the window sum (plus one sum per block of ``2**shift`` bins) is
-updated by counting the new frame's indices in and the evicted frame's out, and each level's
-bin is found from the block sums. Same integers, same float arithmetic: the codes are
-bit-identical to the reference path (``test/test_incremental_window.py``), at a fraction of the
-memory traffic. Needs numba (a pinned dependency); :func:`available` says whether it can run.
+at 500 bins, although a frame only holds ~0.7 M activations. Here a frame is kept sparse: per
+neuron the count of activations in its *hot bin* (the bin of 0, where a ReLU puts about two
+thirds of them) plus the bin index of every other activation. The window sum (plus one sum per
+block of ``2**shift`` bins) is updated by counting the new frame in and the evicted frame
+out, and each level's bin is found from the block sums. Same integers, same float arithmetic:
+the codes are bit-identical to the reference path (``test/test_incremental_window.py``), at a
+fraction of the memory traffic. Needs numba (a pinned dependency); :func:`available` says
+whether it can run.
 """
 
 from __future__ import annotations
@@ -32,40 +34,57 @@ MAX_BINS = 1 << 16
 
 def available(calibration: Calibration) -> bool:
     """Whether the fast path can run for ``calibration`` (numba present, bins fit uint16)."""
-    return kernels.block_quantiles is not None and calibration.bins <= MAX_BINS
+    return kernels.move_sparse is not None and calibration.bins <= MAX_BINS
 
 
 class FrameBins:
-    """One frame as the bin index of each activation: per layer a (C, P) uint16 array."""
+    """
+    One frame, sparse: per neuron its hot-bin count and the bin indices of the rest.
 
-    __slots__ = ('layers',)
+    Neuron ``r``'s other indices are ``indices[offsets[r]:offsets[r + 1]]`` (uint16);
+    ``max_positions`` is the largest layer's positions per neuron (it bounds window counts).
+    """
 
-    def __init__(self, layers: list[np.ndarray]) -> None:
-        self.layers = layers
+    __slots__ = ('indices', 'offsets', 'hot', 'hot_counts', 'max_positions')
+
+    def __init__(self, indices: np.ndarray, offsets: np.ndarray, hot: np.ndarray,
+                 hot_counts: np.ndarray, max_positions: int) -> None:
+        self.indices, self.offsets, self.hot, self.hot_counts = indices, offsets, hot, hot_counts
+        self.max_positions = int(max_positions)
 
 
 class IndexBinner(Binner):
-    """Per-layer activations of one frame -> :class:`FrameBins` (the Binner's arithmetic)."""
+    """Per-layer activations of one frame -> sparse :class:`FrameBins` (Binner's arithmetic)."""
 
     def __init__(self, calibration: Calibration) -> None:
         """Use the Binner's float32 per-neuron ranges."""
         super().__init__(calibration)
         self._starts = np.cumsum([0, *calibration.neurons_per_layer])
+        # any bin per neuron keeps the counts exact; the bin of 0 makes the sparse part small
+        with np.errstate(divide='ignore', invalid='ignore'):
+            pos = -self._lo_np * np.float32(self.bins) / self._width_np
+        pos = np.nan_to_num(pos, nan=0.0, posinf=0.0, neginf=0.0)
+        self.hot = np.clip(pos, 0, self.bins - 1).astype(np.uint16)
 
     def bin_frame(self, layers: Sequence[torch.Tensor]) -> FrameBins:
         """Bin the first frame of per-layer (batch, C, P) activations; NaN/inf raise."""
         check_layer_widths(layers, self.calibration)
-        out, bad = [], 0
+        total = sum(a.shape[1] * a.shape[2] for a in layers)
+        indices = np.empty(total, np.uint16)
+        offsets = np.empty(self.calibration.n_neurons + 1, np.int64)
+        hot_counts = np.empty(self.calibration.n_neurons, np.int32)
+        pos = bad = 0
         for i, act in enumerate(layers):
             x = np.ascontiguousarray(act[0].numpy(), dtype=np.float32)
-            idx = np.empty(x.shape, np.uint16)
             lo, hi = self._starts[i], self._starts[i + 1]
-            bad += kernels.bin_indices(x, self._lo_np[lo:hi], self._width_np[lo:hi], self.bins,
-                                       idx)
-            out.append(idx)
+            found, pos = kernels.bin_sparse(x, self._lo_np[lo:hi], self._width_np[lo:hi],
+                                            self.bins, self.hot[lo:hi], int(lo), pos, indices,
+                                            offsets, hot_counts)
+            bad += found
         if bad:
             check_finite(layers, self.calibration.layer_names)  # raises, naming the layer
-        return FrameBins(out)
+        return FrameBins(indices[:pos], offsets, self.hot, hot_counts,
+                         max(a.shape[2] for a in layers))
 
 
 class IncrementalQuantiles:
@@ -77,7 +96,6 @@ class IncrementalQuantiles:
             raise ValueError(f'seq_len must be >= 1, got {seq_len!r}')
         self.seq_len, self.k = int(seq_len), int(quantiles)
         self._shape = (calibration.n_neurons, calibration.bins)
-        self._starts = np.cumsum([0, *calibration.neurons_per_layer])[:-1]
         # allocated on the first frame, whose positions per layer bound the window's counts
         self._sums = self._blocks = None
         self._ring: list[FrameBins | None] = [None] * self.seq_len
@@ -91,7 +109,7 @@ class IncrementalQuantiles:
 
     def _allocate(self, frame: FrameBins) -> None:
         # int16 sums halve the memory each frame touches when L x positions fits
-        most = self.seq_len * max(a.shape[1] for a in frame.layers)
+        most = self.seq_len * frame.max_positions
         dtype = np.int16 if most < 1 << 15 else np.int32
         n, bins = self._shape
         self._sums = np.zeros((n, bins), dtype)
@@ -112,9 +130,11 @@ class IncrementalQuantiles:
         evict = self.full
         # the ring keeps the frame's own arrays: the binner allocates new ones per frame
         gone = self._ring[self._next] if evict else frame
-        for start, new, old in zip(self._starts, frame.layers, gone.layers):
-            kernels.move_frame(self._sums, self._blocks, BLOCK_SHIFT, int(start), new, old,
-                               evict)
+        if evict and gone.hot is not frame.hot:
+            raise ValueError('frames binned by different binners cannot share a window')
+        kernels.move_sparse(self._sums, self._blocks, BLOCK_SHIFT, frame.hot, frame.indices,
+                            frame.offsets, frame.hot_counts, gone.indices, gone.offsets,
+                            gone.hot_counts, evict)
         self._ring[self._next] = frame
         self._next = (self._next + 1) % self.seq_len
         self._filled = min(self._filled + 1, self.seq_len)

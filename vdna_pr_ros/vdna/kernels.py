@@ -129,82 +129,114 @@ else:
 
 
 # -- incremental window (the node's fast path, see vdna/incremental.py) ---------------------
-def _bin_indices(x, lo, width, bins, out):  # pragma: no cover - compiled
-    """Bin index of every activation of one frame's (C, P) layer: _bin_layer's arithmetic."""
+def _bin_sparse(x, lo, width, bins, hot, row0, pos, out, offsets, hot_count):  # pragma: no cover
+    """
+    Bin one frame's (C, P) layer like _bin_layer, keeping each neuron's hot bin as a count.
+
+    Row ``row0 + c``'s other bin indices go to ``out[offsets[row] : offsets[row + 1]]`` from
+    ``pos`` on; returns ``(non-finite values, next free position)``. The first loop over a
+    row has no branch (it vectorises); the second writes every index and advances only off
+    the hot bin, so the ~2/3 of MobileNetV2 activations that are the ReLU's 0 cost no
+    mispredicted branch.
+    """
     nbins = np.float32(bins)
     last = bins - 1
     bad = 0
+    row_bins = np.empty(x.shape[1], np.int32)
     for c in range(x.shape[0]):
         left = lo[c]
         span = width[c]
         for p in range(x.shape[1]):
             value = x[c, p]
-            if not np.isfinite(value):
-                bad += 1
-                out[c, p] = 0
-                continue
-            pos = (value - left) * nbins / span
-            i = int(pos) if pos > 0 else 0
-            if i > last:
-                i = last
-            out[c, p] = i
-    return bad
+            bad += 0 if np.isfinite(value) else 1
+            v = (value - left) * nbins / span
+            i = int(v) if v > 0 else 0  # NaN lands in 0; a non-finite frame raises anyway
+            row_bins[p] = min(max(i, 0), last)
+        h = hot[c]
+        offsets[row0 + c] = pos
+        n_hot = 0
+        for p in range(x.shape[1]):
+            i = row_bins[p]
+            out[pos] = i
+            is_hot = i == h
+            pos += 1 - is_hot
+            n_hot += is_hot
+        hot_count[row0 + c] = n_hot
+    offsets[row0 + x.shape[0]] = pos
+    return bad, pos
 
 
-def _move_frame(sums, blocks, shift, start, new, old, evict):  # pragma: no cover
-    """Count a layer's new bin indices into the window rows, uncount the evicted ones (old)."""
-    for c in range(new.shape[0]):
-        row = start + c
-        for p in range(new.shape[1]):
-            b = new[c, p]
-            sums[row, b] += 1
-            blocks[row, b >> shift] += 1
-        if evict:
-            for p in range(old.shape[1]):
-                b = old[c, p]
-                sums[row, b] -= 1
-                blocks[row, b >> shift] -= 1
-
-
-def _block_quantiles(sums, blocks, shift, k, out):  # pragma: no cover - compiled
+def _move_sparse(sums, blocks, shift, hot, new, new_off, new_hot, old, old_off, old_hot,
+                 evict):  # pragma: no cover - compiled
     """
-    _quantiles of each row of ``sums``, visiting only the blocks where a level falls.
+    Count a frame into the window sums (and their block sums), uncount the evicted one.
+
+    Each neuron's hot bin moves by one addition of the two frames' hot counts; only the other
+    activations (~1/3 for MobileNetV2) are counted one by one, so the long runs of increments
+    of one counter, each waiting on the one before, are gone. (Placing the quantile levels
+    in the same pass, while the row is in cache, measured no faster.)
+    """
+    for r in range(sums.shape[0]):
+        h = hot[r]
+        delta = new_hot[r] - old_hot[r] if evict else new_hot[r]
+        sums[r, h] += delta
+        blocks[r, h >> shift] += delta
+        for p in range(new_off[r], new_off[r + 1]):
+            b = new[p]
+            sums[r, b] += 1
+            blocks[r, b >> shift] += 1
+        if evict:
+            for p in range(old_off[r], old_off[r + 1]):
+                b = old[p]
+                sums[r, b] -= 1
+                blocks[r, b >> shift] -= 1
+
+
+def _row_levels(row, block_row, shift, k, out):  # pragma: no cover - compiled
+    """
+    _quantiles of one row of counts, visiting only the blocks where a level falls.
 
     Block sums locate the bin of each level in ~blocks + k x block-size steps instead of two
     passes over every bin; inside a block _scan_levels places the levels as it does for
     _quantiles, on the same integer cumulative counts, so the codes are bit-identical.
     """
-    rows, bins = sums.shape
-    n_blocks = blocks.shape[1]
+    bins = row.shape[0]
+    n_blocks = block_row.shape[0]
     size = 1 << shift
-    for r in range(rows):
-        total = 0.0
-        for q in range(n_blocks):
-            total += blocks[r, q]
-        if total <= 0:
-            for j in range(k):
-                out[r, j] = 0.0
-            continue
-        j = 0
-        target = (j + 0.5) / k * total
-        start = 0.0
-        q = 0
-        while j < k and q < n_blocks:
-            end = start + blocks[r, q]
-            if end >= target:  # a level falls in this block: scan its bins
-                _, j = _scan_levels(sums[r], q * size, min((q + 1) * size, bins), start, j, k,
-                                    total, bins, out[r])
-                target = (j + 0.5) / k * total
-            start = end
-            q += 1
-        while j < k:
-            out[r, j] = 1.0
-            j += 1
+    total = 0.0
+    for q in range(n_blocks):
+        total += block_row[q]
+    if total <= 0:
+        for j in range(k):
+            out[j] = 0.0
+        return
+    j = 0
+    target = (j + 0.5) / k * total
+    start = 0.0
+    q = 0
+    while j < k and q < n_blocks:
+        end = start + block_row[q]
+        if end >= target:  # a level falls in this block: scan its bins
+            _, j = _scan_levels(row, q * size, min((q + 1) * size, bins), start, j, k, total,
+                                bins, out)
+            target = (j + 0.5) / k * total
+        start = end
+        q += 1
+    while j < k:
+        out[j] = 1.0
+        j += 1
+
+
+def _block_quantiles(sums, blocks, shift, k, out):  # pragma: no cover - compiled
+    """_row_levels of every row of ``sums``."""
+    for r in range(sums.shape[0]):
+        _row_levels(sums[r], blocks[r], shift, k, out[r])
 
 
 if numba is not None:
-    bin_indices = numba.njit(cache=True, nogil=True)(_bin_indices)
-    move_frame = numba.njit(cache=True, nogil=True)(_move_frame)
+    _row_levels = numba.njit(cache=True, nogil=True)(_row_levels)
+    bin_sparse = numba.njit(cache=True, nogil=True)(_bin_sparse)
+    move_sparse = numba.njit(cache=True, nogil=True)(_move_sparse)
     block_quantiles = numba.njit(cache=True, nogil=True)(_block_quantiles)
 else:
-    bin_indices = move_frame = block_quantiles = None
+    bin_sparse = move_sparse = block_quantiles = None
