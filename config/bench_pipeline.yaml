@@ -1,8 +1,8 @@
 # The node's pipeline rows of config/bench_shared.yaml alone (minutes instead of an hour):
 #   vdna-pr-bench config/bench_pipeline.yaml --no-studies
 # Each method once plain (ranking only), once with the matching stage (normalisation, sequence
-# matching, acceptance: recall at 100 % precision) and, for all neurons, once with geometric
-# verification too (recall at 100 % precision by the node's rule); the quantile code and the
+# matching, acceptance: recall at 100 % precision), for all neurons also with normalisation
+# alone (single windows, sequence_length 1) and once with geometric verification too (recall at 100 % precision by the node's rule); the quantile code and the
 # shipped encoder E on the same neuron selections. Nordland's 64x32 frames are not verifiable.
 shared: ../shared
 cache_dir: runs/bench/cache
@@ -27,10 +27,12 @@ datasets:
     start: 1904
 methods:
   - {label: VDNA quantile (all), method: vdna-quantile}
+  - {label: VDNA quantile (all) + normalisation, method: vdna-quantile, pipeline: normalised}
   - {label: VDNA quantile (all) + matching, method: vdna-quantile, pipeline: matched}
   - {label: VDNA quantile (all) + matching + verification, method: vdna-quantile,
      pipeline: verified}
   - {label: VDNA-PR_all, method: vdna-pr}
+  - {label: VDNA-PR_all + normalisation, method: vdna-pr, pipeline: normalised}
   - {label: VDNA-PR_all + matching, method: vdna-pr, pipeline: matched}
   - {label: VDNA-PR_all + matching + verification, method: vdna-pr, pipeline: verified}
   - {label: VDNA quantile (last layer), method: vdna-quantile, selection: '-1'}

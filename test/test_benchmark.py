@@ -42,6 +42,8 @@ def _config(tmp_path) -> dict:
             {'label': 'Nonsense', 'method': 'no-such-method'},
             {'label': 'VDNA quantile node', 'method': 'vdna-quantile', 'pipeline': 'verified'},
             {'label': 'SeqSLAM matched', 'method': 'seqslam', 'pipeline': 'matched'},
+            {'label': 'VDNA quantile normalised', 'method': 'vdna-quantile',
+             'pipeline': 'normalised'},
         ],
         'sequence_study': {'methods': ['VDNA quantile', 'SeqSLAM'],
                            'lengths': [[1, 3], [3, 1], 2]},
@@ -76,6 +78,8 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert all(cell.replace('.', '').isdigit() for cell in node_row[-2:]), node_row
     assert rows['VDNA quantile'].endswith('| - | - |')
     assert 'n/a [' in rows['SeqSLAM matched [matched]'] and 'no window descriptors' in table
+    normalised = rows['VDNA quantile normalised [normalised]'].rstrip(' |').split(' | ')
+    assert normalised[-1] == '-' and normalised[-2].replace('.', '').isdigit(), normalised
 
     doc = json.loads((out / 'results.json').read_text())
     assert doc['kind'] == 'vdna_pr_ros.bench_results' and doc['schema_version'] == 1
@@ -172,7 +176,8 @@ def test_shared_bench_config_is_valid():
     pipeline = load_bench(Path(__file__).resolve().parents[1] / 'config' / 'bench_pipeline.yaml',
                           shared='/somewhere')
     assert [d.name for d in pipeline.datasets] == [d.name for d in spec.datasets]
-    assert {m.pipeline for m in pipeline.methods} == {'plain', 'matched', 'verified'}
+    assert {m.pipeline for m in pipeline.methods} == {'plain', 'normalised', 'matched',
+                                                      'verified'}
 
 
 def test_dataset_that_cannot_be_read_gives_na_rows(tmp_path):

@@ -158,7 +158,9 @@ class DatasetBench:
                               f'(pipeline {pipeline!r})')
         start = time.perf_counter()
         sides = self.sides(method, map_len, query_len)
-        matching = self.config.matching if pipeline != 'plain' else None
+        matching = None if pipeline == 'plain' else self.config.matching
+        if pipeline == 'normalised':  # domain normalisation without sequence matching
+            matching = replace(matching, sequence_length=1)
         results, gt = evaluate_method(method, *sides, GroundTruthSpec(run.spec.tolerance),
                                       map_len, query_len, dataset=run.spec.name,
                                       extra={'label': label}, k=self.top_k, matching=matching)

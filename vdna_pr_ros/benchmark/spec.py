@@ -24,7 +24,8 @@ Layout (every key but ``datasets`` and ``methods`` optional)::
 
 ``pipeline`` (per method, default ``plain``): ``matched`` runs the node's matching stage (the
 ``matching`` section: domain normalisation, sequence matching, acceptance) and adds recall at
-100 % precision; ``verified`` adds geometric verification (the ``verify`` section) and recall
+100 % precision; ``normalised`` runs it with ``sequence_length`` 1 (domain normalisation and
+acceptance, each window on its own); ``verified`` adds geometric verification (the ``verify`` section) and recall
 at 100 % precision with it, scored by the node's rule (``vdna-pr-eval --verify``).
 Relative paths are relative to the working directory. Map frame i and query frame i of a
 dataset show the same place; positives are within ``tolerance`` frames.
@@ -44,7 +45,7 @@ from vdna_pr_ros.errors import ConfigError
 
 DEFAULT_LENGTHS = ((1, 5), (5, 1), (5, 5), (15, 15), (25, 25))
 #: What a method row runs after ranking (see the module docstring).
-PIPELINES = ('plain', 'matched', 'verified')
+PIPELINES = ('plain', 'normalised', 'matched', 'verified')
 #: Field annotations (strings under postponed evaluation) checked by type when parsing.
 _SCALARS = {'int': int, 'str': str, 'float': (int, float)}
 TOP_KEYS = {'shared', 'cache_dir', 'out_dir', 'top_k', 'datasets', 'methods', 'sequence_study',
@@ -92,8 +93,8 @@ class MethodSpec:
     #: Reported as not applicable above this many map windows (0 = no limit).
     max_places: int = 0
     train: TrainSpec | None = None
-    #: plain (ranking only), matched (+ the node's matching stage) or verified (+ geometric
-    #: verification).
+    #: plain (ranking only), normalised (+ the matching stage on single windows), matched
+    #: (+ the node's matching stage) or verified (+ geometric verification).
     pipeline: str = 'plain'
 
 
