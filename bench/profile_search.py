@@ -89,8 +89,8 @@ def stage_rows(index: SearchIndex, queries: np.ndarray) -> list[str]:
     return [f'| whole search (k = {SHORTLIST}) | {full:.2f} |',
             f'| projection {index.dim} -> {index.reduce_dim} | {proj:.2f} |',
             f'| inverted file ({index.nprobe} of {index.cells} cells) | {probe - proj:.2f} |',
-            f'| reading back the {index.rerank} shortlisted full vectors (a copy: an upper bound of '
-            f'the re-ranking) | {rows - probe:.2f} |']
+            f'| reading back the {index.rerank} shortlisted full vectors (a copy: an upper '
+            f'bound of the re-ranking) | {rows - probe:.2f} |']
 
 
 def setting_rows(vectors: np.ndarray, queries: np.ndarray, threshold: int) -> list[str]:
@@ -135,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 1
     lines = [f'`python bench/profile_search.py --entries {args.entries} --queries '
-             f'{len(queries)}`: the node\'s index ({index!r}), the node\'s normalised '
+             f"{len(queries)}`: the node's index ({index!r}), the node's normalised "
              f'day_left windows, caches evicted before each query, medians in ms, load '
              f'average {os.getloadavg()[0]:.1f}.', '', '| part | ms |', '|---|---:|',
              *stage_rows(index, queries), '',

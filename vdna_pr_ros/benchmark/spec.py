@@ -25,8 +25,9 @@ Layout (every key but ``datasets`` and ``methods`` optional)::
 ``pipeline`` (per method, default ``plain``): ``matched`` runs the node's matching stage (the
 ``matching`` section: domain normalisation, sequence matching, acceptance) and adds recall at
 100 % precision; ``normalised`` runs it with ``sequence_length`` 1 (domain normalisation and
-acceptance, each window on its own); ``verified`` adds geometric verification (the ``verify`` section) and recall
-at 100 % precision with it, scored by the node's rule (``vdna-pr-eval --verify``).
+acceptance, each window on its own); ``verified`` adds geometric verification (the
+``verify`` section) and recall at 100 % precision with it, scored by the node's rule
+(``vdna-pr-eval --verify``).
 Relative paths are relative to the working directory. Map frame i and query frame i of a
 dataset show the same place; positives are within ``tolerance`` frames.
 """
