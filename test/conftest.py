@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+import shutil
+from typing import Iterable
 
 import pytest
 
@@ -20,6 +22,16 @@ def require_shared(*parts: str) -> Path:
             pytest.fail(msg + ' and VDNA_PR_REQUIRE_SHARED=1')
         pytest.skip(msg)
     return path
+
+
+def copy_walk(dest: Path, walk: str, frames: Iterable[int]) -> Path:
+    """Copy Gardens Point ``walk``'s ``frames`` to ``dest / walk``, renumbered from 0."""
+    src = require_shared('data', 'gardens_point', walk)
+    out = dest / walk
+    out.mkdir()
+    for n, i in enumerate(frames):
+        shutil.copy(src / f'Image{i:03d}.jpg', out / f'Image{n:03d}.jpg')
+    return out
 
 
 @pytest.fixture

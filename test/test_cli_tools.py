@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-import shutil
 
-from conftest import require_shared
+from conftest import copy_walk, require_shared
 import numpy as np
 import pytest
 import torch
@@ -31,12 +30,7 @@ TINY = ['--backbone', 'tiny-random', '--bins', '16', '--batch-size', '4']
 
 
 def _walk(tmp_path: Path, walk: str, n: int = 24) -> Path:
-    src = require_shared('data', 'gardens_point', walk)
-    out = tmp_path / walk
-    out.mkdir()
-    for i in range(n):
-        shutil.copy(src / f'Image{i:03d}.jpg', out)
-    return out
+    return copy_walk(tmp_path, walk, range(n))
 
 
 def test_calibrate_and_vdna_cli(tmp_path, capsys):

@@ -11,9 +11,8 @@ window's own pairs, never a wrong one.
 from __future__ import annotations
 
 import json
-import shutil
 
-from conftest import require_shared
+from conftest import copy_walk
 import pytest
 
 from vdna_pr_ros.cli import eval as eval_cli
@@ -24,12 +23,9 @@ FRAMES = range(60, 120)
 @pytest.fixture(scope='module')
 def folders(tmp_path_factory):
     """Copy frames 60-119 of both walks (renumbered from 0) into two folders."""
-    gp = require_shared('data', 'gardens_point')
     root = tmp_path_factory.mktemp('walks')
     for walk in ('day_right', 'day_left'):
-        (root / walk).mkdir()
-        for n, i in enumerate(FRAMES):
-            shutil.copy(gp / walk / f'Image{i:03d}.jpg', root / walk / f'Image{n:03d}.jpg')
+        copy_walk(root, walk, FRAMES)
     return root / 'day_right', root / 'day_left'
 
 

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 from pathlib import Path
-import shutil
 
-from conftest import require_shared
+from conftest import copy_walk
 import numpy as np
 import pytest
 import torch
@@ -151,12 +150,7 @@ def test_merge_checks_compatibility_and_keeps_sessions(tmp_path: Path):
 
 
 def _walk(tmp_path: Path, walk: str, n: int) -> Path:
-    src = require_shared('data', 'gardens_point', walk)
-    out = tmp_path / walk
-    out.mkdir()
-    for i in range(n):
-        shutil.copy(src / f'Image{i:03d}.jpg', out)
-    return out
+    return copy_walk(tmp_path, walk, range(n))
 
 
 def test_map_cli_compact_append_and_merge(tmp_path: Path, capsys):

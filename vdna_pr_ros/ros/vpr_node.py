@@ -462,9 +462,9 @@ class VprNode(Node):
             if result is not None and result.candidates and self.cfg.node.publish_match_image:
                 thumb = self.pipeline.thumbnail(result.candidates[0]['entry'])
         for reason, count in resets.items():
-            if count != reset_before[reason] and reason == 'backwards':
-                self._forget_frames()  # stamps may now name other images
             if count != reset_before[reason]:
+                if reason == 'backwards':
+                    self._forget_frames()  # stamps may now name other images
                 self.log.warn(f'reset:{reason}', f'window restarted: stamp {item.stamp_ns} '
                               + ('went backwards' if reason == 'backwards' else
                                  f'is more than node.max_frame_gap={self.cfg.node.max_frame_gap}'
