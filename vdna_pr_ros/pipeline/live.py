@@ -15,111 +15,38 @@ from __future__ import annotations
 
 from collections import deque
 import dataclasses
-from dataclasses import dataclass, field
 import logging
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
+from vdna_pr_ros.maps.build import compat_subset
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
 from vdna_pr_ros.matching.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.matching.normalisation import DomainStats
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
-from vdna_pr_ros.methods import build_method, Method
-from vdna_pr_ros.pipeline.features import FrameEncoder
+from vdna_pr_ros.pipeline.assembly import assemble, backbone_threads
 from vdna_pr_ros.pipeline.incremental import make_describer
 from vdna_pr_ros.pipeline.live_map import LiveMap
 from vdna_pr_ros.pipeline.live_store import StoreLink
+from vdna_pr_ros.pipeline.live_verify import LiveVerification, map_verify_config
 from vdna_pr_ros.pipeline.streaming import StageTimer
-from vdna_pr_ros.pipeline.traverse import calibration_for, load_backbone
-from vdna_pr_ros.vdna.calibration import Calibration
-from vdna_pr_ros.verification import (
-    claimed_frames, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames,
-    rerank, Verifier)
+from vdna_pr_ros.pipeline.window_result import (
+    AcceptanceSummary, MatchingSummary, Result, VerificationSummary)
+from vdna_pr_ros.verification import claimed_frames, Verifier
 
 LOG = logging.getLogger(__name__)
 #: Thumbnail size (width, height) kept per online entry for ~/match_image.
 THUMB = (160, 120)
 
 
-@dataclass
-class Result:
-    """One processed full window."""
-
-    stamp_ns: int
-    window_stamps: list[int]
-    #: Best sequence score first: dicts with entry, stamp_ns, distance (single window; None
-    #: when outside its shortlist), sequence_score, speed, origin, pose.
-    candidates: list[dict]
-    #: Entries the query could match.
-    searched: int
-    added: bool = False
-    timings: dict = field(default_factory=dict)
-    #: Acceptance of the best candidate (None when nothing was searchable).
-    decision: Decision | None = None
-    #: Query windows the sequence scores aggregate.
-    depth: int = 0
-    #: The decision on the best candidate, with node.accept_distance applied.
-    accepted: bool = False
-    #: Entry number of the window when it was added online, else None.
-    added_entry: int | None = None
-    #: Whether the candidates were re-ranked by verification.
-    reranked: bool = False
-    #: Stamps of the query frames the candidates claim, newest first: the window's and, with
-    #: sequence matching, those of the earlier windows of the sequence (verification.window).
-    claimed_stamps: list[int] = field(default_factory=list)
-
-
 def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
     """Fill the fields left at their defaults with the map's; refuse conflicting ones."""
     return merge_with_map(cfg, stored.db, where=f'map file {stored.path!r}')
-
-
-def backbone_threads(cfg: Config) -> Config:
-    """
-    Leave one CPU to the worker when the node runs two threads and backbone.threads is 0.
-
-    Measured on two cores (bench/bench_node.py): a two-thread backbone beside the worker
-    sustains 25 Hz, a one-thread one 30 Hz, because the library's own threads then no longer
-    compete with the window, search and verification for the second core.
-    """
-    if cfg.node.pipeline_threads < 2 or cfg.backbone.threads:
-        return cfg
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else os.cpu_count()
-    threads = max(1, (cpus or 1) - 1)
-    LOG.info('backbone.threads 0 with node.pipeline_threads 2: the backbone uses %d CPU '
-             'thread(s), leaving one to the worker', threads)
-    return dataclasses.replace(cfg, backbone=dataclasses.replace(cfg.backbone, threads=threads))
-
-
-def load_calibration(cfg: Config, backbone: Backbone, stored: LiveMap | None) -> Calibration:
-    """Load the calibration ``vdna.calibration`` names, else take the one the map carries."""
-    if cfg.vdna.calibration:
-        return calibration_for(cfg, backbone, None)
-    if stored is None:
-        raise ConfigError(
-            'no calibration: set vdna.calibration to a calibration file from '
-            'vdna-pr-calibrate (online mode without a map needs one)')
-    calib = map_calibration(stored.db)
-    calib.check_backbone(backbone)
-    return calib
-
-
-def build_live_method(cfg: Config, calibration: Calibration) -> Method:
-    """Build the descriptor method, refusing pure matchers (they cannot search a map)."""
-    method = build_method(cfg.descriptor, calibration.meta())
-    if not method.has_descriptor:
-        raise ConfigError(
-            f'descriptor.method {cfg.descriptor.method!r} is a matcher without descriptors; '
-            'the node needs a descriptor method such as vdna-quantile or vdna-pr')
-    return method
 
 
 def build_matching(cfg: Config, stored: LiveMap | None) -> MatchingStream:
@@ -159,13 +86,11 @@ class LivePipeline:
         if stored is not None:
             cfg = self.cfg = adopt_map_settings(cfg, stored)
         cfg = self.cfg = backbone_threads(cfg)
-        self.backbone = load_backbone(cfg)
-        self.calibration = load_calibration(cfg, self.backbone, stored)
-        self.method = build_live_method(cfg, self.calibration)
-        self.encoder = FrameEncoder(self.backbone, self.calibration, self.method.local_layer,
-                                    self.method.needs)
-        record = descriptor_config(cfg, self.backbone, self.calibration, self.method,
-                                   cfg.vdna.seq_len)
+        parts = assemble(cfg, map_db=stored.db if stored is not None else None,
+                         needed_by='the node')
+        self.backbone, self.calibration = parts.backbone, parts.calibration
+        self.method, self.encoder = parts.method, parts.encoder
+        record = parts.record()
         if stored is not None:
             expected = compat_subset(record)
             if not node.online:
@@ -181,8 +106,7 @@ class LivePipeline:
         self.map.configure_index(node.index, node.index_approx_above, transform)
         self.describer = self._describer(int(node.max_frame_gap * 1e9))
         self.store = self._open_store(record, stored) if node.map_store else None
-        self.verifier = self._make_verifier()
-        self._map_frames: MapFrames | None = None
+        self.verification = self._make_verification()
         # the window stamps of the current sequence, newest first (its claimed query frames)
         self._sequence_windows: deque[list[int]] = deque(
             maxlen=max(1, cfg.matching.sequence_length))
@@ -191,6 +115,20 @@ class LivePipeline:
         self._last_added: int | None = None
         self._last_added_pose: np.ndarray | None = None
         self.thumbs: dict[int, np.ndarray] = {}
+
+    def _make_verification(self) -> LiveVerification | None:
+        """Build the ``verify`` section's verification (the map's features fix the extractor)."""
+        verify = self.cfg.verify
+        if not verify.enabled or verify.features == 'none':
+            return None
+        verify = map_verify_config(verify, self.map.db, self.map.path)
+        self.cfg = dataclasses.replace(self.cfg, verify=verify)
+        return LiveVerification(verify, self.map)
+
+    @property
+    def verifier(self) -> Verifier | None:
+        """Geometric verifier of the ``verify`` section (None when it is off)."""
+        return self.verification.verifier if self.verification is not None else None
 
     def _open_store(self, record: dict, stored: LiveMap | None) -> StoreLink:
         """Open ``node.map_store`` in the map's descriptor space (compact maps: projected)."""
@@ -221,13 +159,10 @@ class LivePipeline:
     def update(self, cfg: Config) -> None:
         """Apply changed dynamic (``node``) parameters."""
         self.cfg = dataclasses.replace(self.cfg, node=cfg.node, matching=cfg.matching)
-        if self.verifier is not None:
+        if self.verification is not None:
             # the extractor and the map's features stay; the matching/RANSAC settings may change
-            keep = self.cfg.verify
-            self.cfg = dataclasses.replace(self.cfg, verify=dataclasses.replace(
-                cfg.verify, features=keep.features, max_features=keep.max_features,
-                max_side=keep.max_side, min_side=keep.min_side))
-            self.verifier = Verifier(self.cfg.verify)
+            self.verification.reconfigure(cfg.verify)
+            self.cfg = dataclasses.replace(self.cfg, verify=self.verification.cfg)
         self.describer.window.max_gap_ns = int(cfg.node.max_frame_gap * 1e9)
         acceptor = self.matching.acceptor
         acceptor.accept_score = cfg.matching.accept_score
@@ -313,7 +248,7 @@ class LivePipeline:
         return Result(int(stamp_ns), window_stamps, candidates, searched, added, timer.stages,
                       decision, depth, self._accept(decision, candidates), self._last_added,
                       claimed_stamps=(self._claimed_stamps(depth)
-                                      if self.verifier is not None else []))
+                                      if self.verification is not None else []))
 
     def _accept(self, decision: Decision | None, candidates: list[dict]) -> bool:
         """Return the matching decision, gated (when set) by the single-window distance."""
@@ -327,21 +262,34 @@ class LivePipeline:
         distance = candidates[0]['distance']
         return gate <= 0 or (distance is not None and distance <= gate)
 
-    def describe_matching(self, result: Result) -> tuple[dict, dict]:
-        """Return the ``matching`` and ``acceptance`` blocks of a candidates document."""
+    def describe_matching(self, result: Result) -> tuple[MatchingSummary, AcceptanceSummary]:
+        """Return how ``result`` was matched and the evidence and thresholds of acceptance."""
         m, acceptor = self.matching.cfg, self.matching.acceptor
         decision = result.decision or Decision(False, 1.0, 1.0, 0)
-        matching = {'normalisation': self.matching.map_stats.name,
-                    'sequence_length': m.sequence_length, 'depth': result.depth,
-                    'speed_min': float(self.matching.sequence.speeds.min()),
-                    'speed_max': float(self.matching.sequence.speeds.max())}
-        acceptance = {'sequence_score': decision.score, 'ratio': decision.ratio,
-                      'consistency': decision.consistency,
-                      'accept_score': acceptor.accept_score,
-                      'accept_ratio': acceptor.accept_ratio, 'agree_k': acceptor.agree_k,
-                      'agree_m': acceptor.agree_m,
-                      'accept_distance': self.cfg.node.accept_distance}
+        speeds = self.matching.sequence.speeds
+        matching = MatchingSummary(self.matching.map_stats.name, m.sequence_length,
+                                   result.depth, float(speeds.min()), float(speeds.max()))
+        acceptance = AcceptanceSummary(
+            decision.score, decision.ratio, decision.consistency, acceptor.accept_score,
+            acceptor.accept_ratio, acceptor.agree_k, acceptor.agree_m,
+            self.cfg.node.accept_distance)
         return matching, acceptance
+
+    def verification_summary(self, reranked: bool, live_intrinsics: bool
+                             ) -> VerificationSummary:
+        """How this window's candidates were verified (the document's ``verification``)."""
+        if self.verification is None:
+            return VerificationSummary(False, 'none', self.cfg.verify.min_inliers, reranked,
+                                       False)
+        return self.verification.summary(reranked, live_intrinsics)
+
+    def resets(self) -> dict[str, int]:
+        """How often the window restarted, by reason (``backwards``, ``gap``)."""
+        return dict(self.describer.window.resets)
+
+    def resets_since(self, before: dict[str, int]) -> list[str]:
+        """Return the reasons the window restarted since :meth:`resets` returned ``before``."""
+        return [k for k, v in self.describer.window.resets.items() if v != before.get(k)]
 
     def _maybe_add(self, query: np.ndarray, normalised: np.ndarray, window_stamps: list[int],
                    pose: np.ndarray | None, rgb: np.ndarray) -> bool:
@@ -367,75 +315,6 @@ class LivePipeline:
         if node.publish_match_image:
             self.thumbs[entry] = cv2.resize(rgb, THUMB, interpolation=cv2.INTER_AREA)
         return True
-
-    # -- geometric verification (the node runs it on its own thread) -----------------------
-    def _make_verifier(self) -> Verifier | None:
-        """Build the ``verify`` section's verifier; a map's stored features fix the extractor."""
-        verify = self.cfg.verify
-        if not verify.enabled or verify.features == 'none':
-            return None
-        db = self.map.db
-        store = db.local_features if db is not None else None
-        if store is not None:
-            stored = {k: store.info[k] for k in ('kind', 'max_features', 'max_side', 'min_side')}
-            mine = FeatureExtractor.from_config(verify).describe()
-            if any(mine[k] != v for k, v in stored.items()):
-                LOG.info("verify: using the map's local feature settings %s", stored)
-                verify = dataclasses.replace(
-                    verify, features=stored['kind'], max_features=stored['max_features'],
-                    max_side=stored['max_side'], min_side=stored['min_side'])
-                self.cfg = dataclasses.replace(self.cfg, verify=verify)
-        elif db is not None and len(db):
-            LOG.warning('map %s holds no local features: its entries cannot be verified '
-                        '("not_available"); rebuild it with vdna-pr-map', self.map.path)
-        return Verifier(verify)
-
-    def candidate_pairs(self, result: Result) -> list[MapPairs]:
-        """
-        Return each candidate's claimed map frames to verify against (call under the map lock).
-
-        Per candidate (the first ``verify.top_k``): ``(entry holding the frame, its stored
-        features)`` newest first, along the candidate's path (its ``speed``, the sequence's
-        depth); empty (``not_available``) for entries of a map store, which are not in this
-        map, or when the map stores no features.
-        """
-        candidates = result.candidates
-        db = self.map.db
-        if db is None or db.local_features is None:
-            return [[] for _ in candidates[:self.cfg.verify.top_k]]
-        if self._map_frames is None or self._map_frames.db is not db:
-            self._map_frames = MapFrames(db)
-        pairs = self.cfg.verify.window_pairs or len(result.claimed_stamps) or db.seq_len
-        return [self._map_frames.pairs(c['entry'], pairs, float(c.get('speed', 1.0)),
-                                       max(1, result.depth), self.cfg.vdna.seq_len)
-                if c['origin'] != 'store' and c['entry'] < len(db) else []
-                for c in candidates[:self.cfg.verify.top_k]]
-
-    def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
-               intrinsics: Intrinsics | None, budget_ms: float | None = None) -> None:
-        """Verify ``result``'s candidates in place (adds ``verification``; may re-rank)."""
-        verifier = self.verifier
-        outcomes = verifier.verify(query, range(len(result.candidates)),
-                                   lambda i, n: pairs[i][:n] if i < len(pairs) else [],
-                                   intrinsics, self._map_intrinsics(), budget_ms)
-        for cand, outcome in zip(result.candidates, outcomes):
-            cand['verification'] = outcome.to_dict()
-        if self.cfg.verify.rerank and any(o.verified for o in outcomes):
-            order = rerank([c['distance'] for c in result.candidates], outcomes)
-            result.reranked = order != list(range(len(order)))
-            result.candidates = [result.candidates[i] for i in order]
-            if order[0] != 0:
-                # the sequence decision was taken on the old rank 1, not on this entry
-                result.accepted = False
-
-    def _map_intrinsics(self) -> Intrinsics | None:
-        store = self.map.db.local_features if self.map.db is not None else None
-        values = store.intrinsics if store is not None else None
-        return Intrinsics(*values) if values else None
-
-    def attach_features(self, entry: int, query: LocalFeatures) -> None:
-        """Store the local features of an entry added online (call under the map's lock)."""
-        self.map.db.attach_local_features(self.verifier.extractor.describe(), {entry: query})
 
     def thumbnail(self, entry: int) -> np.ndarray | None:
         """RGB image of an entry added online for ~/match_image (prebuilt maps store none)."""

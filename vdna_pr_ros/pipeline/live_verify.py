@@ -1,0 +1,111 @@
+"""
+Geometric verification of a live window's candidates against the map's stored frames.
+
+:class:`LiveVerification` pairs each candidate's claimed map frames (its window and, with
+sequence matching, its path) with the query's claimed frames and runs the
+:class:`~vdna_pr_ros.verification.Verifier` on them. A map's stored local features fix the
+extractor settings (features of other settings would not match).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+
+from vdna_pr_ros.config import VerifyConfig
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.pipeline.window_result import Result, VerificationSummary
+from vdna_pr_ros.verification import (
+    FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames, rerank,
+    Verifier)
+
+LOG = logging.getLogger(__name__)
+#: Extractor settings a map's stored features fix.
+EXTRACTOR_KEYS = ('features', 'max_features', 'max_side', 'min_side')
+
+
+def map_verify_config(verify: VerifyConfig, db: MapDatabase | None,
+                      where: str = 'the map') -> VerifyConfig:
+    """Return ``verify`` with the extractor settings of the map's stored features."""
+    store = db.local_features if db is not None else None
+    if store is None:
+        if db is not None and len(db):
+            LOG.warning('map %s holds no local features: its entries cannot be verified '
+                        '("not_available"); rebuild it with vdna-pr-map', where)
+        return verify
+    stored = {k: store.info[k] for k in ('kind', 'max_features', 'max_side', 'min_side')}
+    mine = FeatureExtractor.from_config(verify).describe()
+    if all(mine[k] == v for k, v in stored.items()):
+        return verify
+    LOG.info("verify: using the map's local feature settings %s", stored)
+    return dataclasses.replace(verify, features=stored['kind'],
+                               max_features=stored['max_features'],
+                               max_side=stored['max_side'], min_side=stored['min_side'])
+
+
+class LiveVerification:
+    """The verifier of a live map (not thread-safe: the runner serialises map access)."""
+
+    def __init__(self, verify: VerifyConfig, live_map) -> None:
+        """Verify against ``live_map`` (a :class:`~vdna_pr_ros.pipeline.live_map.LiveMap`)."""
+        self.cfg = verify
+        self.map = live_map
+        self.verifier = Verifier(verify)
+        self._map_frames: MapFrames | None = None
+
+    def reconfigure(self, verify: VerifyConfig) -> None:
+        """Take new matching / RANSAC settings; the extractor (and the map's features) stay."""
+        self.cfg = dataclasses.replace(verify, **{k: getattr(self.cfg, k)
+                                                  for k in EXTRACTOR_KEYS})
+        self.verifier = Verifier(self.cfg)
+
+    def pairs(self, result: Result, seq_len: int) -> list[MapPairs]:
+        """
+        Return each candidate's claimed map frames to verify against.
+
+        Per candidate (the first ``verify.top_k``): ``(entry holding the frame, its stored
+        features)`` newest first, along the candidate's path (its ``speed``, the sequence's
+        depth); empty (``not_available``) for entries of a map store, which are not in this
+        map, or when the map stores no features.
+        """
+        candidates = result.candidates[:self.cfg.top_k]
+        db = self.map.db
+        if db is None or db.local_features is None:
+            return [[] for _ in candidates]
+        if self._map_frames is None or self._map_frames.db is not db:
+            self._map_frames = MapFrames(db)
+        pairs = self.cfg.window_pairs or len(result.claimed_stamps) or db.seq_len
+        return [self._map_frames.pairs(c['entry'], pairs, float(c.get('speed', 1.0)),
+                                       max(1, result.depth), seq_len)
+                if c['origin'] != 'store' and c['entry'] < len(db) else []
+                for c in candidates]
+
+    def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
+               intrinsics: Intrinsics | None, budget_ms: float | None = None) -> None:
+        """Verify ``result``'s candidates in place (adds ``verification``; may re-rank)."""
+        outcomes = self.verifier.verify(query, range(len(result.candidates)),
+                                        lambda i, n: pairs[i][:n] if i < len(pairs) else [],
+                                        intrinsics, self._map_intrinsics(), budget_ms)
+        for cand, outcome in zip(result.candidates, outcomes):
+            cand['verification'] = outcome.to_dict()
+        if self.cfg.rerank and any(o.verified for o in outcomes):
+            order = rerank([c['distance'] for c in result.candidates], outcomes)
+            result.reranked = order != list(range(len(order)))
+            result.candidates = [result.candidates[i] for i in order]
+            if order[0] != 0:
+                # the sequence decision was taken on the old rank 1, not on this entry
+                result.accepted = False
+
+    def _map_intrinsics(self) -> Intrinsics | None:
+        store = self.map.db.local_features if self.map.db is not None else None
+        values = store.intrinsics if store is not None else None
+        return Intrinsics(*values) if values else None
+
+    def attach(self, entry: int, query: LocalFeatures) -> None:
+        """Store the local features of an entry added online."""
+        self.map.db.attach_local_features(self.verifier.extractor.describe(), {entry: query})
+
+    def summary(self, reranked: bool, live_intrinsics: bool) -> VerificationSummary:
+        """Return the candidates document's ``verification`` block for one window."""
+        return VerificationSummary(True, self.cfg.features, self.cfg.min_inliers, reranked,
+                                   live_intrinsics or self.verifier.intrinsics is not None)
