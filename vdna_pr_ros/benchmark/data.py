@@ -22,8 +22,9 @@ from vdna_pr_ros.benchmark.spec import BenchSpec, DatasetSpec, MethodSpec
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import DatasetError, VdnaPrError
 from vdna_pr_ros.methods import build_method, method_class
+from vdna_pr_ros.pipeline.assembly import load_calibration
 from vdna_pr_ros.pipeline.features import FrameEncoder, TraverseFeatures
-from vdna_pr_ros.pipeline.traverse import calibration_for, SourceSpec, traverse_features
+from vdna_pr_ros.pipeline.traverse import SourceSpec, traverse_features
 from vdna_pr_ros.vdna.calibration import Calibration
 
 LOG = logging.getLogger(__name__)
@@ -93,7 +94,8 @@ def prepare_dataset(spec: BenchSpec, ds: DatasetSpec, backbone: Backbone) -> Dat
     times = {}
     start = time.perf_counter()
     dataset_cfg = replace(cfg, vdna=replace(cfg.vdna, calibration=ds.calibration))
-    calib = calibration_for(dataset_cfg, backbone, frame_range(ds.map, ds), cache)
+    calib = load_calibration(dataset_cfg, backbone, source=frame_range(ds.map, ds),
+                             cache_dir=cache)
     times['calibration_s'] = time.perf_counter() - start
     encoder = FrameEncoder(backbone, calib, _wanted_local_layer(spec, calib.meta()),
                            wanted_needs(spec))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import numpy as np
@@ -20,16 +21,14 @@ from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
 from vdna_pr_ros.evaluation.precision import recall_at_precision
 from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
-from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.map_record import (calibrated_ratio, CALIBRATED_SCORE,
                                              stored_statistics)
-from vdna_pr_ros.methods import build_method, method_class, METHODS
-from vdna_pr_ros.pipeline.features import FrameEncoder
-from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
-                                           method_meta, require_window, scratch_dir,
+from vdna_pr_ros.methods import METHODS
+from vdna_pr_ros.pipeline.assembly import assemble
+from vdna_pr_ros.pipeline.traverse import (describe_traverse, require_window, scratch_dir,
                                            traverse_windows)
 from vdna_pr_ros.verification import MapFrames
 
@@ -102,13 +101,11 @@ def command(args: argparse.Namespace) -> int:
     query_len = args.query_seq_len or cfg.vdna.seq_len
     require_window(map_spec, map_len, 'map source')
     require_window(query_spec, query_len, 'query source')
-    backbone = load_backbone(cfg)
-    # Methods that never bin (GAP, SeqSLAM, VLAD) need no calibration pass either.
-    needs_counts = 'counts' in method_class(cfg.descriptor.method).needs
-    calib = calibration_for(cfg, backbone, map_spec) if needs_counts else None
-    method = build_method(cfg.descriptor, method_meta(backbone, calib))
     plots = {'thumbs'} if args.plots else set()
-    encoder = FrameEncoder(backbone, calib, method.local_layer, method.needs | plots)
+    # methods that never bin (GAP, SeqSLAM, VLAD) need no calibration pass either
+    parts = assemble(cfg, source=map_spec, extra_needs=plots)
+    backbone, calib, method, encoder = parts.backbone, parts.calibration, parts.method, \
+        parts.encoder
     batch = cfg.backbone.batch_size
     with scratch_dir(None) as scratch:
         sides = [describe_traverse(spec, encoder, method, length, batch, scratch,
@@ -153,15 +150,11 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
                           f'{args.map!r}, which carries its own calibration; drop it')
     given = _given(args)
     cfg = merge_with_map(cfg, db, given, MAP_OPTIONS, f'--map {args.map!r}')
-    backbone = load_backbone(cfg)
-    calib = map_calibration(db)
-    calib.check_backbone(backbone)
-    method = build_method(cfg.descriptor, calib.meta())
-    if not method.has_descriptor:
-        raise ConfigError(f'method {method.name!r} has no descriptors to store in a map')
-    record = compat_subset(descriptor_config(cfg, backbone, calib, method, db.seq_len))
-    db.check_compatible(record, f'--map {args.map!r}')
-    encoder = FrameEncoder(backbone, calib, method.local_layer, method.needs)
+    # the map's calibration, whatever a config file names: its descriptors were binned so
+    cfg = dataclasses.replace(cfg, vdna=dataclasses.replace(cfg.vdna, calibration=''))
+    parts = assemble(cfg, map_db=db, needed_by='a saved map')
+    method, encoder = parts.method, parts.encoder
+    db.check_compatible(parts.compat(db.seq_len), f'--map {args.map!r}')
     # --seq-len cannot change the map's windows; it is the queries' L, like the node's
     query_len = args.query_seq_len or (cfg.vdna.seq_len if 'vdna.seq_len' in given
                                        else db.seq_len)

@@ -14,17 +14,14 @@ import sys
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_verify_options,
                                     config_from_args, required_source, run_main,
                                     verify_from_args)
-from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.maps.build import build_map, descriptor_config, map_calibration
+from vdna_pr_ros.maps.build import build_map
 from vdna_pr_ros.maps.compact import fit_projection
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.maps.merge import merge_maps
 from vdna_pr_ros.matching.map_record import attach_statistics
 from vdna_pr_ros.matching.normalisation import parse_normalisation
-from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.features import FrameEncoder
-from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
-                                           require_window, scratch_dir)
+from vdna_pr_ros.pipeline.assembly import assemble
+from vdna_pr_ros.pipeline.traverse import describe_traverse, require_window, scratch_dir
 from vdna_pr_ros.verification import FeatureExtractor, intrinsics_from_config
 from vdna_pr_ros.verification.offline import attach_map_features
 
@@ -67,19 +64,11 @@ def command(args: argparse.Namespace) -> int:
         cfg.maps.compact_whiten = args.whiten
     base = MapDatabase.load(args.append) if args.append else None
     require_window(spec, cfg.vdna.seq_len, 'map source')
-    backbone = load_backbone(cfg)
     domain = not cfg.vdna.calibration and base is None
-    if base is not None and not cfg.vdna.calibration:
-        calib = map_calibration(base)  # the new session must bin like the old one
-        calib.check_backbone(backbone)
-    else:
-        calib = calibration_for(cfg, backbone, spec)
-    method = build_method(cfg.descriptor, calib.meta())
-    if not method.has_descriptor:
-        raise ConfigError(f'method {method.name!r} is a matcher without descriptors; a map '
-                          'needs a descriptor method such as vdna-quantile or vdna-pr')
+    # an appended session bins like the map it joins (its calibration)
+    parts = assemble(cfg, map_db=base, source=spec, needed_by='a map')
+    method, encoder = parts.method, parts.encoder
     seq_len = cfg.vdna.seq_len
-    encoder = FrameEncoder(backbone, calib, method.local_layer, method.needs)
     # the window descriptors are spilled to the scratch folder and memory-mapped until the
     # map is saved: a map build holds one chunk of them at a time (pipeline/spill.py)
     with scratch_dir(None) as scratch:
@@ -87,8 +76,7 @@ def command(args: argparse.Namespace) -> int:
                                     scratch, args.cache_dir, fit=True, spill=True)
         notes = f'domain calibration on the map traverse {spec.path}' if domain else \
             f'calibration {cfg.vdna.calibration}'
-        db = build_map(windows, method,
-                       descriptor_config(cfg, backbone, calib, method, seq_len), seq_len,
+        db = build_map(windows, method, parts.record(seq_len), seq_len,
                        args.every_n_windows or cfg.maps.every_n, notes, args.robot,
                        args.session or str(spec.path))
         summary = windows.meta.get('source_summary', '')
