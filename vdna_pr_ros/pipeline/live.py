@@ -9,6 +9,11 @@ are taken from the map, and explicit ones are checked against it.
 :meth:`LivePipeline.process` returns a :class:`Result` for every full window: the ranked
 candidates among the searchable entries and, in online loop-closure mode, whether the window
 was added to the map.
+
+A pipeline takes no locks: one caller at a time. Live, that caller is
+:class:`~vdna_pr_ros.pipeline.runner.LiveRunner`, which holds its one lock around every call
+(its backbone thread calls only :meth:`LivePipeline.encode`, which reads no window or map
+state).
 """
 
 from __future__ import annotations

@@ -112,6 +112,8 @@ import json
 import math
 from typing import Any, Sequence
 
+from vdna_pr_ros.pipeline.run_records import WindowOutput
+
 SCHEMA_NAME = 'vdna_pr_ros/candidates'
 SCHEMA_VERSION = 4
 ORIGINS = ('map', 'online', 'store')
@@ -296,6 +298,18 @@ def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
         'verification': info,
         'latency_ms': {k: round(float(v), 3) for k, v in latency_ms.items()},
     }
+
+
+def document_of(out: WindowOutput) -> dict:
+    """Return the document of one window the live runner produced (node and in-order replays)."""
+    result = out.result
+    return make_document(
+        stamp_ns=result.stamp_ns, frame_id=out.frame.frame_id,
+        window_stamps=result.window_stamps, map_info=out.map_info, method=out.method,
+        matching=out.matching._asdict(), acceptance=out.acceptance._asdict(),
+        accepted=result.accepted, candidates=result.candidates,
+        latency_ms={k: v * 1e3 for k, v in out.latency_s.items()},
+        verification=verification_info(*out.verification))
 
 
 def dumps(doc: dict) -> str:

@@ -216,13 +216,7 @@ class VprNode(Node):
     def _publish(self, out: WindowOutput) -> None:
         """Publish one window (called from the runner's threads)."""
         result, node = out.result, self.cfg.node
-        doc = cand.make_document(
-            stamp_ns=result.stamp_ns, frame_id=out.frame.frame_id,
-            window_stamps=result.window_stamps, map_info=out.map_info, method=out.method,
-            matching=out.matching._asdict(), acceptance=out.acceptance._asdict(),
-            accepted=result.accepted, candidates=result.candidates,
-            latency_ms={k: v * 1e3 for k, v in out.latency_s.items()},
-            verification=cand.verification_info(*out.verification))
+        doc = cand.document_of(out)
         self.pub_candidates.publish(messages.string(cand.dumps(doc)))
         poses = [c['pose'] for c in result.candidates if c.get('pose') is not None]
         if poses:
