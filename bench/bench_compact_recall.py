@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 from pathlib import Path
 import sys
 import time
 
-os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _common  # first: this checkout on sys.path, the environment
+
+_common.passive_openmp()
 
 import numpy as np  # noqa: E402
 

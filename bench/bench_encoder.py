@@ -25,11 +25,10 @@ import sys
 import tempfile
 import time
 
+from _common import write_result
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.backbones.dinov2 import (  # noqa: E402
     Dinov2Backbone, make_random_dinov2_checkpoint)
@@ -159,7 +158,7 @@ def _emit(lines: list[str], out: str) -> int:
     text = '\n'.join(lines)
     print(text)
     if out:
-        Path(out).write_text(text + '\n')
+        write_result(out, text)
     return 0
 
 

@@ -25,15 +25,13 @@ Usage: python bench/bench_lookalike.py [--shared ../shared] [--queries 20] [--up
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 import sys
 
+from _common import load_average, SHARED, write_result
 import cv2
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
@@ -106,7 +104,7 @@ def hypothesis_table(cfg: VerifyConfig, queries: list, maps: dict, offsets: list
 def main() -> int:
     """Run the look-alike test and write a Markdown table."""
     p = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    p.add_argument('--shared', default=str(REPO.parent / 'shared'))
+    p.add_argument('--shared', default=str(SHARED))
     p.add_argument('--queries', type=int, default=20)
     p.add_argument('--upscale', type=int, default=10)
     p.add_argument('--far', type=int, default=10)
@@ -141,7 +139,7 @@ def main() -> int:
                 for i in range(200)]
     offsets = sorted({o * sign for o in args.offsets for sign in (-1, 1)})
     hypotheses = hypothesis_table(cfg, day_left, maps, offsets)
-    load = ' / '.join(f'{v:.2f}' for v in os.getloadavg())
+    load = load_average()
     table = ('| queries vs the 200 Gardens Point day_right frames | queries | pairs | '
              'verified pairs | most matches | most inliers | statuses |\n'
              '|---|---:|---:|---:|---:|---:|---|\n'
@@ -153,8 +151,7 @@ def main() -> int:
              f'{cfg.features.upper()} features; load average {load}')
     print(table)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(table + '\n')
+        write_result(args.out, table)
     return 0
 
 

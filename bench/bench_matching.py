@@ -20,10 +20,9 @@ from pathlib import Path
 import sys
 import time
 
+import _common  # noqa: F401 (this checkout on sys.path)
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.config import MatchingConfig  # noqa: E402
 from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402

@@ -31,11 +31,9 @@ import subprocess
 import sys
 import tempfile
 
+from _common import MOBILENET as MODEL, REPO as ROOT, SHARED, write_result
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / 'shared'
-MODEL = SHARED / 'models' / 'mobilenet_v2_1.0_224.onnx'
 NORDLAND = SHARED / 'data' / 'nordland_64x32'
 
 
@@ -73,7 +71,6 @@ def eval_cmd(map_dir: Path, query_dir: Path, json_path: Path) -> list[str]:
 def write_bag(path: Path, n: int) -> None:
     """Write n Nordland summer frames, cycled, as a ROS 2 bag of raw rgb8 images."""
     import cv2
-    sys.path.insert(0, str(ROOT))  # run as a script: the package is beside bench/
     from vdna_pr_ros.io.bag_writer import write_image_bag
     files = sorted((NORDLAND / 'summer').iterdir())
     images = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
@@ -159,7 +156,7 @@ def main() -> int:
     text = '\n'.join(rows) + '\n'
     print(text)
     if args.out:
-        Path(args.out).write_text(text)
+        write_result(args.out, text)
     return 0
 
 

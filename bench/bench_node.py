@@ -41,10 +41,9 @@ import sys
 import tempfile
 import time
 
+from _common import REPO, RESULTS, SHARED
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from vdna_pr_ros.cli import map as map_cli  # noqa: E402
 from vdna_pr_ros.maps.map_db import MapDatabase  # noqa: E402
@@ -204,7 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the benchmark."""
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--shared', default=os.environ.get('VDNA_PR_SHARED', REPO.parent / 'shared'))
+    p.add_argument('--shared', default=str(SHARED))
     p.add_argument('--entries', type=int, default=10_000, help='map size to benchmark')
     p.add_argument('--rates', type=float, nargs='+', default=[10, 20, 25, 30])
     p.add_argument('--frames', type=int, default=300,
@@ -213,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--workdir', help='keep maps and logs here')
     p.add_argument('--variants', nargs='+', default=list(VARIANTS),
                    choices=tuple(VARIANTS), help='node configurations, run one after another')
-    p.add_argument('--out', default=str(REPO / 'bench' / 'results' / 'node.md'))
+    p.add_argument('--out', default=str(RESULTS / 'node.md'))
     args = p.parse_args(argv)
     inputs = shared_inputs(Path(args.shared))
     if inputs is None:

@@ -16,10 +16,9 @@ import sys
 import tempfile
 import time
 
+import _common  # noqa: F401 (this checkout on sys.path)
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 from vdna_pr_ros.ros.replay import dds_env  # noqa: E402
 
 PAIRS = (('reliable', 'best_effort'), ('reliable', 'reliable'), ('best_effort', 'best_effort'))

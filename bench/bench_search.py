@@ -23,28 +23,15 @@ from __future__ import annotations
 
 import argparse
 import gc
-import os
 from pathlib import Path
 import sys
 import time
 
-
-def _early_threads(argv: list[str]) -> str:
-    """Return the --threads value (default 2) before argparse runs."""
-    for i, arg in enumerate(argv):
-        if arg.startswith('--threads='):
-            return arg.split('=', 1)[1]
-        if arg == '--threads' and i + 1 < len(argv):
-            return argv[i + 1]
-    return '2'
-
+import _common  # first: this checkout on sys.path, the environment
 
 # Thread pools must be sized, and idle OpenMP threads must sleep rather than spin, before numpy
 # and faiss load: on a shared CPU spinning workers turn a 0.5 ms search into 5-10 ms.
-os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
-os.environ.setdefault('OPENBLAS_NUM_THREADS', _early_threads(sys.argv))
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+_common.passive_openmp(_common.option_value(sys.argv, '--threads', '2'))
 
 import faiss  # noqa: E402
 import numpy as np  # noqa: E402

@@ -21,11 +21,10 @@ import sys
 import tempfile
 import time
 
+from _common import MOBILENET, write_result
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.backbones import build_backbone  # noqa: E402
 from vdna_pr_ros.backbones.dinov2 import (  # noqa: E402
@@ -74,7 +73,7 @@ def bench_backbone(name: str, backbone, bins: int, repeats: int) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print a Markdown table."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument('--mobilenet', default='../shared/models/mobilenet_v2_1.0_224.onnx')
+    p.add_argument('--mobilenet', default=str(MOBILENET))
     p.add_argument('--bins', type=int, default=500)
     p.add_argument('--repeats', type=int, default=10)
     p.add_argument('--threads', type=int, default=2)
@@ -98,8 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     table = '\n'.join(rows)
     print(table)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(table + '\n')
+        write_result(args.out, table)
     return 0
 
 

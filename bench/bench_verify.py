@@ -23,15 +23,13 @@ Usage: python bench/bench_verify.py [--shared ../shared] [--queries 60] [--featu
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 import sys
 import time
 
+from _common import load_average, SHARED, write_result
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
 from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
@@ -45,7 +43,7 @@ SPAN = DEPTH + SEQ_LEN - 1
 def main() -> int:
     """Run the benchmark and write a Markdown table."""
     p = argparse.ArgumentParser(description=__doc__.split('\n')[1])
-    p.add_argument('--shared', default=str(REPO.parent / 'shared'))
+    p.add_argument('--shared', default=str(SHARED))
     p.add_argument('--queries', type=int, default=60)
     p.add_argument('--features', type=int, default=1000)
     p.add_argument('--kind', default='orb')
@@ -78,8 +76,7 @@ def main() -> int:
              '|---|---|---:|---:|---:|---:|---:|---:|---:|---|\n' + '\n'.join(rows))
     print(table)
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(table + '\n')
+        write_result(args.out, table)
     return 0
 
 
@@ -101,7 +98,7 @@ def run(mode: str, verifier: Verifier, ids: list[int], query_f: dict, map_f: dic
         verify_ms.append((time.perf_counter() - t1) * 1e3)
         cpu_ms.append((time.process_time() - c1) * 1e3)
         verified += sum(r.verified for r in results)
-    load = ' / '.join(f'{v:.2f}' for v in os.getloadavg())
+    load = load_average()
     keypoints = np.mean([len(query_f[i]) for i in ids])
     return (f'| {mode} | {args.kind} | {args.features} | {keypoints:.0f} | {len(ids)} | '
             f'{np.median(extract_ms):.1f} / {np.percentile(extract_ms, 95):.1f} | '

@@ -16,11 +16,10 @@ import argparse
 from pathlib import Path
 import sys
 
+import _common  # noqa: F401 (this checkout on sys.path)
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint  # noqa: E402
 from vdna_pr_ros.encoder.model import code_descriptor  # noqa: E402

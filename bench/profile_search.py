@@ -24,10 +24,9 @@ from pathlib import Path
 import sys
 import time
 
-os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / 'bench'))
+import _common  # first: this checkout on sys.path, the environment
+
+_common.passive_openmp()
 
 from bench_node import benchmark_map, shared_inputs  # noqa: E402
 import numpy as np  # noqa: E402
@@ -117,11 +116,11 @@ def main(argv: list[str] | None = None) -> int:
     """Profile the search and write the tables."""
     p = argparse.ArgumentParser(description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument('--shared', default=os.environ.get('VDNA_PR_SHARED', REPO.parent / 'shared'))
+    p.add_argument('--shared', default=str(_common.SHARED))
     p.add_argument('--entries', type=int, default=10_000)
     p.add_argument('--queries', type=int, default=160)
     p.add_argument('--workdir', default='runs/profile_frame')
-    p.add_argument('--out', default=str(REPO / 'bench' / 'results' / 'profile_search.md'))
+    p.add_argument('--out', default=str(_common.RESULTS / 'profile_search.md'))
     args = p.parse_args(argv)
     inputs = shared_inputs(Path(args.shared))
     if inputs is None:

@@ -18,10 +18,9 @@ from pathlib import Path
 import sys
 import time
 
+import _common  # noqa: F401 (this checkout on sys.path)
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.backbones import build_backbone  # noqa: E402
 from vdna_pr_ros.benchmark.data import method_config, prepare_dataset  # noqa: E402
