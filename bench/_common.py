@@ -30,7 +30,8 @@ if str(REPO) not in sys.path:
 
 
 def passive_openmp(blas_threads: str | None = None) -> None:
-    """Let idle OpenMP threads sleep (and size OpenBLAS) unless the caller's shell set them.
+    """
+    Let idle OpenMP threads sleep (and size OpenBLAS) unless the caller's shell set them.
 
     Call before numpy / faiss load: on a shared CPU, spinning OpenMP workers turn a 0.5 ms
     search into 5-10 ms.

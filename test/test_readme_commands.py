@@ -1,11 +1,16 @@
 """
-The README's "Offline tools" command blocks run literally, as a new user would type them.
+The README's tool command blocks run literally, as a new user would type them.
 
-The README is parsed at test time (others edit it too). The ```bash blocks run in order, in
-one shell (a user's terminal session), in a copy of the project (symlinks to this checkout's
-files, ``.venv`` and ``install/``) whose ``../shared`` is a 12-frame cut of the real shared
-folder: the same paths, names, topics and the real MobileNetV2, so the commands are the
-README's own, only the inputs are small.
+The README is parsed at test time (others edit it too). The ```bash blocks of the sections in
+``RUN_SECTIONS`` run in order, in one shell (a user's terminal session), in a copy of the
+project (symlinks to this checkout's files, ``.venv`` and ``install/``) whose ``../shared`` is
+a 12-frame cut of the real shared folder: the same paths, names, topics and the real
+MobileNetV2, so the commands are the README's own, only the inputs are small.
+
+Not run: the set-up commands of "Quick start" (they are what this suite runs in), the node's
+``ros2 run`` forms (``ros2cli`` is not on PyPI), and ``docs/results.md``, whose commands take
+minutes to an hour on the full shared data; for those only the scripts and files they name are
+checked to exist.
 """
 
 from __future__ import annotations
@@ -76,7 +81,10 @@ def workspace(tmp_path_factory):
     return project_copy(root)
 
 
-BLOCKS = section_blocks((REPO / 'README.md').read_text(), 'Offline tools')
+#: README sections whose ```bash blocks run, in this order (the order of the README).
+RUN_SECTIONS = ('Offline tools', 'Your own data', 'Maps and stores')
+BLOCKS = [block for heading in RUN_SECTIONS
+          for block in section_blocks((REPO / 'README.md').read_text(), heading)]
 
 
 def test_offline_section_has_commands():
@@ -114,3 +122,13 @@ def test_offline_blocks_run_literally(workspace):
         assert 'live Recall@1' in out, out
     if any('vdna-pr-play' in block for block in BLOCKS):
         assert 'done: 12 images' in out, out
+
+
+def test_results_commands_name_existing_files():
+    """Every bench script, config file and doc image docs/results.md names exists."""
+    text = (REPO / 'docs' / 'results.md').read_text()
+    named = set(re.findall(r'\b((?:bench|config|encoders)/[\w./-]+\.(?:py|yaml|pt))', text))
+    named |= {f'docs/{m}' for m in re.findall(r'\]\((img/[\w.-]+)\)', text)}
+    assert any(n.startswith('bench/') for n in named), named
+    missing = sorted(n for n in named if not (REPO / n).is_file())
+    assert not missing, f'docs/results.md names files that do not exist: {missing}'
