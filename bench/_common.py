@@ -1,5 +1,5 @@
 """
-What the scripts in ``bench/`` share: the checkout, the paths, the environment, the tables.
+What the scripts in ``bench/`` share: the checkout, the paths, the environment, result files.
 
 Every script starts with ``import _common`` (``bench/`` is ``sys.path[0]`` when a script runs
 as ``python bench/<script>.py``), before numpy, faiss or torch are imported, so that:
@@ -17,7 +17,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 import sys
-from typing import Iterable, Sequence
+from typing import Sequence
 
 REPO = Path(__file__).resolve().parents[1]
 BENCH = REPO / 'bench'
@@ -54,18 +54,6 @@ def option_value(argv: Sequence[str], flag: str, default: str) -> str:
 def load_average(sep: str = ' / ') -> str:
     """Return the 1 / 5 / 15-minute load averages, two decimals each."""
     return sep.join(f'{v:.2f}' for v in os.getloadavg())
-
-
-def command_line() -> str:
-    """Return this script's command line as typed (for the first line of a results file)."""
-    return ' '.join(sys.argv)
-
-
-def markdown_table(head: Sequence[str], rows: Iterable[Sequence], align: str = '---') -> str:
-    """Return a Markdown table: ``head`` and one line per row (cells formatted with ``str``)."""
-    lines = ['| ' + ' | '.join(head) + ' |', '|' + f'{align}|' * len(head)]
-    lines += ['| ' + ' | '.join(str(v) for v in row) + ' |' for row in rows]
-    return '\n'.join(lines)
 
 
 def write_result(path: str | Path, text: str) -> Path:
