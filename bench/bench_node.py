@@ -48,7 +48,7 @@ sys.path.insert(0, str(REPO))
 
 from vdna_pr_ros.cli import map as map_cli  # noqa: E402
 from vdna_pr_ros.maps.map_db import MapDatabase  # noqa: E402
-from vdna_pr_ros.ros import replay  # noqa: E402
+from vdna_pr_ros.ros import launcher, replay  # noqa: E402
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION  # noqa: E402
 
 STAGES = ('decode', 'queue', 'backbone', 'binning', 'handoff', 'window', 'descriptor',
@@ -152,8 +152,8 @@ def run_node(args, big: Path, queries, work: Path, variant: str, domain: int) ->
     overrides = {'node.map_path': str(big), 'node.image_topic': queries.topic,
                  'node.image_transport': 'compressed', 'node.qos': 'reliable',
                  'node.top_k': 10, 'node.diagnostics_period': 0.5, **VARIANTS[variant]}
-    proc = replay.start_node(replay.node_command(None, overrides), domain,
-                             work / f'node-{variant}.log', cwd=REPO)
+    proc = launcher.start_node(launcher.node_command(None, overrides), domain,
+                               work / f'node-{variant}.log', cwd=REPO)
     client = replay.LiveClient(queries.topic, 'compressed', domain_id=domain,
                                name='bench_node')
     cycle = -(-args.frames // len(queries.messages))
@@ -222,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     work = Path(args.workdir or tempfile.mkdtemp(prefix='bench-node-'))
     big = benchmark_map(work, model, right, args.entries)
     queries = replay.read_bag_images(left)
-    for key, value in replay.LOCAL_DDS.items():
+    for key, value in launcher.LOCAL_DDS.items():
         os.environ[key] = value
     rows = []
     for i, variant in enumerate(args.variants):

@@ -20,7 +20,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from vdna_pr_ros.ros.replay import dds_env  # noqa: E402
+from vdna_pr_ros.ros.launcher import dds_env  # noqa: E402
 
 PAIRS = (('reliable', 'best_effort'), ('reliable', 'reliable'), ('best_effort', 'best_effort'))
 

@@ -13,7 +13,8 @@ import numpy as np
 
 from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.ros import messages
-from vdna_pr_ros.ros.replay import LiveClient, LOCAL_DDS, node_command, start_node
+from vdna_pr_ros.ros.launcher import LOCAL_DDS, node_command, start_node
+from vdna_pr_ros.ros.replay import LiveClient
 from vdna_pr_ros.vdna.calibration import calibrate
 
 REPO = Path(__file__).resolve().parents[1]

@@ -52,11 +52,9 @@ def test_v4_validation_names_the_problem():
 
 
 def test_live_summary_reports_precision_and_recall_at_full_precision():
-    from types import SimpleNamespace
-
     import numpy as np
 
-    from vdna_pr_ros.ros import replay
+    from vdna_pr_ros.evaluation import live
     docs = []
     # four windows: two confident correct, one confident wrong, one rejected correct
     for q, (entry, ratio, accepted) in enumerate([(0, 0.2, True), (1, 0.3, True),
@@ -69,13 +67,15 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
         doc['verification']['enabled'] = True
         doc['verification']['verified'] = q == 0
         docs.append(doc)
-    client = SimpleNamespace(docs=docs, invalid=[], diagnostics=[])
     frame_of = {1000 + q: q for q in range(4)}
-    summary = replay.summarise(client, frame_of, np.arange(12), 0, 1.0, 4, 4.0)
-    assert summary['accepted'] == 3 and summary['accepted_precision'] == 2 / 3
-    assert summary['recall_at_100_precision'] == 0.5  # ratios 0.2, 0.3 before the wrong 0.5
-    assert summary['accepted_fraction'] == 0.75
-    assert 'recall at 100 % precision 50.0' in replay.format_summary(summary)
-    assert summary['verified_accepted'] == 1 and summary['verified_precision'] == 1.0
-    assert 'accepted and verified (loop closures to use) 1, 100.0 %' in \
-        replay.format_summary(summary)
+    run = live.LiveRun(docs, invalid=0, diagnostics=None, sent=4, rate_hz=4.0, took_s=1.0)
+    summary = live.summarise(run, frame_of, np.arange(12), 0)
+    out = summary.to_dict()
+    assert out['accepted'] == 3 and out['accepted_precision'] == 2 / 3
+    assert out['recall_at_100_precision'] == 0.5  # ratios 0.2, 0.3 before the wrong 0.5
+    assert out['accepted_fraction'] == 0.75
+    text = live.format_summary(summary)
+    assert 'accepted 3 best matches, 66.7 % of them correct' in text
+    assert 'recall at 100 % precision 50.0' in text
+    assert out['verified_accepted'] == 1 and out['verified_precision'] == 1.0
+    assert 'accepted and verified (loop closures to use) 1, 100.0 %' in text

@@ -23,10 +23,11 @@ import pytest
 
 from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
+from vdna_pr_ros.evaluation.live import live_recall
 from vdna_pr_ros.maps.build import map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION
-from vdna_pr_ros.ros.replay import live_recall, read_bag_images
+from vdna_pr_ros.ros.replay import read_bag_images
 
 RATE_HZ = 4.0
 #: Live and offline R@1 (and accepted fraction) may differ by this much.

@@ -11,7 +11,8 @@ from node_support import (
     image_msgs, local_dds, new_domain, PERIOD, REPO, route, T0, tiny_calibration, tiny_params)
 import pytest
 
-from vdna_pr_ros.ros.replay import LiveClient, node_command, start_node
+from vdna_pr_ros.ros.launcher import node_command, start_node
+from vdna_pr_ros.ros.replay import LiveClient
 
 N = 16
 LATER = 100 * 10**9  # robot 2 drives the route 100 s after robot 1

@@ -24,7 +24,7 @@ from test_save_safety import small_disk
 
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.pipeline.arrivals import ArrivalMonitor
-from vdna_pr_ros.ros.replay import dds_env, node_command
+from vdna_pr_ros.ros.launcher import dds_env, node_command
 from vdna_pr_ros.signals import SignalGuard
 
 EXE = REPO / 'install' / 'vdna_pr_ros' / 'lib' / 'vdna_pr_ros' / 'vpr_node'

@@ -11,7 +11,7 @@ import pytest
 
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.io.bag_writer import write_image_bag
-from vdna_pr_ros.ros.replay import node_command
+from vdna_pr_ros.ros.launcher import node_command
 
 N = 16
 

@@ -11,7 +11,7 @@ from vdna_pr_ros.errors import DatasetError
 from vdna_pr_ros.evaluation import (consecutive_windows, GroundTruth, gt_from_frame_tolerance,
                                     window_ground_truth)
 from vdna_pr_ros.evaluation.evaluate import window_gt
-from vdna_pr_ros.ros.replay import live_ground_truth
+from vdna_pr_ros.evaluation.live import live_ground_truth
 
 
 def test_consecutive_windows():

@@ -324,7 +324,7 @@ def frame_ground_truth(args: argparse.Namespace, plan: dict, db: Any, queries: A
 def command(args: argparse.Namespace, work: Path) -> int:
     """Map, start the node, replay, report."""
     from vdna_pr_ros.maps.map_db import MapDatabase
-    from vdna_pr_ros.ros import replay
+    from vdna_pr_ros.ros import launcher, replay
     plan = prepare(args, work)
     print(f'== {plan["label"]}', flush=True)
     map_path = work / 'map.pt'
@@ -345,11 +345,11 @@ def command(args: argparse.Namespace, work: Path) -> int:
                  'node.image_transport': queries.transport, 'node.qos': 'reliable',
                  'node.top_k': args.top_k, 'node.accept_distance': accept}
     exe = node_executable()
-    cmd = replay.node_command(params_file(), overrides, exe)
+    cmd = launcher.node_command(params_file(), overrides, exe)
     print(f'$ {" ".join(cmd)}', flush=True)
     log_path = work / 'vpr_node.log'
-    proc = replay.start_node(cmd, args.domain_id, log_path)
-    for key, value in replay.LOCAL_DDS.items():
+    proc = launcher.start_node(cmd, args.domain_id, log_path)
+    for key, value in launcher.LOCAL_DDS.items():
         os.environ.setdefault(key, value)
     client = replay.LiveClient(queries.topic, queries.transport, domain_id=args.domain_id,
                                name='vdna_pr_demo')
@@ -366,7 +366,7 @@ def command(args: argparse.Namespace, work: Path) -> int:
 
 
 def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
-    from vdna_pr_ros.ros import replay
+    from vdna_pr_ros.evaluation import live
     frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
     map_frames = np.asarray(db.frame_indices)  # every frame of each entry (window GT)
     print(f'waiting for the node (log: {log_path}) ...', flush=True)
@@ -374,7 +374,7 @@ def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
     frame_gt = plan.get('frame_gt')
     if not args.quiet:
         client.on_candidates = lambda doc: print(
-            replay.describe_doc(doc, frame_of, map_frames, args.tolerance, frame_gt),
+            live.describe_doc(doc, frame_of, map_frames, args.tolerance, frame_gt),
             flush=True)
     print(f'replaying {len(queries.messages)} {queries.msgtype} messages from '
           f'{plan["query_spec"].path} at {plan["rate"]:g} Hz (accept_distance {accept:.4g}) '
@@ -382,20 +382,21 @@ def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
     took = client.play(queries.messages, plan['rate'])
     client.wait_quiet(3.0, timeout=60)
     time.sleep(1.5)  # one more /diagnostics message
-    summary = replay.summarise(client, frame_of, map_frames, args.tolerance, took,
-                               len(queries.messages), plan['rate'], frame_gt,
-                               plan.get('ground_truth', ''))
-    summary['label'] = plan['label']
-    summary['backbone'] = plan['backbone']
-    print(replay.format_summary(summary), flush=True)
+    run = live.LiveRun(list(client.docs), len(client.invalid),
+                       client.diagnostics[-1] if client.diagnostics else None,
+                       len(queries.messages), plan['rate'], took)
+    summary = live.summarise(run, frame_of, map_frames, args.tolerance, frame_gt,
+                             plan.get('ground_truth', ''))
+    print(live.format_summary(summary, plan['label']), flush=True)
     if args.json:
-        Path(args.json).write_text(json.dumps(summary, indent=2))
+        doc = {**summary.to_dict(), 'label': plan['label'], 'backbone': plan['backbone']}
+        Path(args.json).write_text(json.dumps(doc, indent=2))
         print(f'wrote {args.json}')
     if proc.poll() is not None:
         print(f'the node exited early with code {proc.returncode}; see {log_path}',
               file=sys.stderr)
         return 1
-    return 0 if summary['windows'] else 1
+    return 0 if run.docs else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -18,7 +18,7 @@ from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, w
                                              write_plots)
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
-from vdna_pr_ros.evaluation.precision import recall_at_precision
+from vdna_pr_ros.evaluation.operating import recall_at_precision
 from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.entry_frames import entry_windows

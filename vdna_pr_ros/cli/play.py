@@ -38,11 +38,11 @@ def command(args: argparse.Namespace) -> int:
     """Read the bag, wait for a subscriber, play."""
     if not args.rate > 0:
         raise ConfigError(f'--rate must be > 0 images per second, got {args.rate!r}')
-    from vdna_pr_ros.ros import replay
+    from vdna_pr_ros.ros import launcher, replay
     playback = replay.read_playback(args.bag, args.topic, args.odom_topic,
                                     with_odometry=not args.no_odom)
     images = playback.images
-    for key, value in replay.LOCAL_DDS.items():
+    for key, value in launcher.LOCAL_DDS.items():
         os.environ.setdefault(key, value)
     player = replay.BagPlayer(playback, args.domain_id)
     try:

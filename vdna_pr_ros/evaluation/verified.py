@@ -20,7 +20,8 @@ import numpy as np
 from tqdm import tqdm
 
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
-from vdna_pr_ros.evaluation.precision import recall_at_precision
+from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
+from vdna_pr_ros.matching.decision import accept_best
 from vdna_pr_ros.verification import (
     FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
     status_counts, Verifier)
@@ -80,23 +81,27 @@ def sequence_paths(results: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.ones(shape), np.ones(shape[0], np.int64)
 
 
-def _operating(retrieved: np.ndarray, ok: np.ndarray, n_pos: int) -> dict:
-    tp = int(np.count_nonzero(retrieved & ok))
-    n = int(np.count_nonzero(retrieved))
-    return {'precision': tp / n if n else 1.0, 'recall': tp / n_pos, 'retrieved': n,
-            'true_positives': tp}
-
-
 def _acceptance(distances: np.ndarray, precision: dict | None,
                 accept_distance: float) -> tuple[np.ndarray, np.ndarray, str]:
     """Per query: acceptance score (lower = surer), accepted flag, the score's name."""
     if precision is not None and 'per_query' in precision:
+        # the matching stage decided (its results carry sequence scores, not the
+        # single-window distances the node's gate reads: the gate is not applied offline)
         per = precision['per_query']
         return (np.asarray(per['score'], np.float64), np.asarray(per['accepted'], bool),
                 str(precision.get('score', 'score')))
     best = distances[:, 0]
-    accepted = best <= accept_distance if accept_distance > 0 else np.isfinite(best)
-    return best, accepted, 'distance'
+    return best, accept_best(best, accept_distance), 'distance'
+
+
+def _face(scored: DecisionScore, **settings) -> dict:
+    """One way's ``operating_point`` and ``recall_at_100_precision`` (results JSON)."""
+    point = scored.point
+    precision, recall = point.precision, point.recall
+    return {'operating_point': {**settings, 'precision': 1.0 if precision is None else precision,
+                                'recall': 0.0 if recall is None else recall,
+                                'retrieved': point.retrieved, 'true_positives': point.correct},
+            'recall_at_100_precision': scored.at(1.0).recall}
 
 
 def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
@@ -104,27 +109,18 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
                     precision: dict | None = None) -> dict:
     """Precision/recall at the operating point and recall at 100 % precision, both ways."""
     rows = np.arange(len(ranked))
-    has_pos = gt.has_positive
-    n_pos = int(np.count_nonzero(has_pos))
-    best_ok = gt.contains(rows, ranked[:, 0])
     score, accepted, score_name = _acceptance(distances, precision, accept_distance)
     first_verified = verification['verified'][:, 0]
-    gated = np.where(first_verified, score, np.inf)
+    scored = operating_precision(score, accepted, gt.contains(rows, ranked[:, 0]),
+                                 gt.has_positive, first_verified, score_name, (1.0,))
     offsets = verification['frame_offset'][:, 0]
     times = verification['time_ms']
+    gate = {'accept_distance': float(accept_distance)}
     return {
         'rule': 'rank 1 accepted (and verified)', 'score': score_name,
-        'without_verification': {
-            'operating_point': {'accept_distance': float(accept_distance),
-                                **_operating(accepted, best_ok, n_pos)},
-            'recall_at_100_precision': recall_at_precision(score, best_ok, has_pos, 1.0)[0]},
-        'with_verification': {
-            'operating_point': {'min_inliers': int(min_inliers),
-                                'accept_distance': float(accept_distance),
-                                **_operating(accepted & first_verified, best_ok, n_pos)},
-            'recall_at_100_precision': recall_at_precision(
-                gated, best_ok & first_verified, has_pos, 1.0)[0]},
-        'queries': len(ranked), 'queries_with_positive': n_pos,
+        'without_verification': _face(scored.accepted, **gate),
+        'with_verification': _face(scored.loop_closures, min_inliers=int(min_inliers), **gate),
+        'queries': len(ranked), 'queries_with_positive': scored.accepted.point.with_positive,
         'verified_queries': int(np.count_nonzero(first_verified)),
         'verified_in_top_k': int(np.count_nonzero(verification['verified'].any(axis=1))),
         'verified_by_frame_offset': {str(k): int(np.count_nonzero(offsets == k))

@@ -29,6 +29,7 @@ from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
+from vdna_pr_ros.matching.decision import decide
 from vdna_pr_ros.matching.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.matching.normalisation import DomainStats
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
@@ -317,15 +318,9 @@ class LivePipeline:
 
     def _accept(self, decision: Decision | None, candidates: list[dict]) -> bool:
         """Return the matching decision, gated (when set) by the single-window distance."""
-        gate = self.cfg.node.accept_distance
-        if decision is None:
-            # store candidates only (no sequence evidence): the distance gate alone, if set
-            return bool(candidates) and 0 < gate and candidates[0]['origin'] == 'store' \
-                and candidates[0]['distance'] <= gate
-        if not decision.accepted:
-            return False
-        distance = candidates[0]['distance']
-        return gate <= 0 or (distance is not None and distance <= gate)
+        best = candidates[0] if candidates else {}
+        return decide(None if decision is None else decision.accepted, best.get('distance'),
+                      best.get('origin'), self.cfg.node.accept_distance).accepted
 
     def describe_matching(self, result: Result) -> tuple[dict, dict]:
         """Return the ``matching`` and ``acceptance`` blocks of a candidates document."""
