@@ -12,10 +12,10 @@ from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_
                                     verify_from_args)
 from vdna_pr_ros.cli.matching_options import add_matching_options, apply_matching_options
 from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.evaluation import (evaluate_ranking, format_table, make_results, RECALL_VALUES,
-                                    window_ground_truth, write_results_json)
-from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, window_frames,
-                                             write_plots)
+from vdna_pr_ros.evaluation import (format_table, RECALL_VALUES, window_ground_truth,
+                                    write_results_json)
+from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, score_ranking,
+                                             window_frames, write_plots)
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
 from vdna_pr_ros.evaluation.operating import recall_at_precision
@@ -178,15 +178,12 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
         print(f'note: {note}')
     frame_gt = gt_spec.frame_gt_counts(int(map_windows.max()) + 1, len(query))
     gt = window_ground_truth(frame_gt, query.window_frames, map_windows, gt_spec.window_rule)
-    recall, pr = evaluate_ranking(ranked, distances, gt,
-                                  [n for n in RECALL_VALUES if n <= len(db)])
-    results = make_results(method=method.name, dataset=args.dataset or args.map,
-                           map_source=args.map, query_source=query_spec.path, recall=recall,
-                           pr=pr, ranked_indices=ranked, ranked_distances=distances,
-                           num_map=len(db), ground_truth=gt_spec.describe(),
-                           descriptor={**db.descriptor_config, 'query_seq_len': query_len,
-                                       'matching': describe_matching(cfg.matching, ratio)},
-                           precision=precision_block(found, gt, cfg.matching.agree_k))
+    results = score_ranking(method.name, ranked, distances, gt, len(db),
+                            dataset=args.dataset or args.map, map_source=args.map,
+                            query_source=query_spec.path, ground_truth=gt_spec.describe(),
+                            descriptor={**db.descriptor_config, 'query_seq_len': query_len,
+                                        'matching': describe_matching(cfg.matching, ratio)},
+                            precision=precision_block(found, gt, cfg.matching.agree_k))
     if args.verify:
         if db.local_features is None:
             raise ConfigError(f'--verify: the map {args.map} holds no local features; rebuild '
