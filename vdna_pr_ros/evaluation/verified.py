@@ -2,14 +2,16 @@
 Scores with and without geometric verification, from one ranking, by the node's rule.
 
 The node's decision is on its best candidate (rank 1 after sequence matching): a loop closure
-is trusted when that candidate is accepted and, with verification on, verified (the
-candidates document's ``accepted`` and ``verification.verified``). Without verification a
-query is retrieved when accepted; with verification when accepted and its rank 1 verified.
-Recall at 100 % precision sweeps the acceptance score (results' ``precision`` block; without
-one, the best distance, and acceptance is ``distance <= accept_distance`` when that is set):
-with verification, unverified queries get an infinite score and count as wrong, so they are
-never retrieved below the loosest threshold and never at 100 % precision. Recall's
-denominator is always the queries with a positive.
+is trusted when that candidate is accepted and, with verification on, verified
+(:mod:`vdna_pr_ros.matching.decision`; the candidates document's ``accepted`` and
+``verification.verified``). Without verification a query is retrieved when accepted; with
+verification when accepted and its rank 1 verified, both scored by
+:func:`vdna_pr_ros.evaluation.operating.operating_precision`. Recall at 100 % precision sweeps
+the acceptance score (results' ``precision`` block; without one, the best distance, and
+acceptance is ``distance <= accept_distance`` when that is set): with verification, unverified
+queries get an infinite score and count as wrong, so they are never retrieved below the
+loosest threshold and never at 100 % precision. Recall's denominator is always the queries
+with a positive.
 """
 
 from __future__ import annotations

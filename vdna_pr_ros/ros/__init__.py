@@ -1,4 +1,4 @@
-"""ROS 2 side: the node, message conversion, parameters, bag replay."""
+"""ROS 2 side: the node, message conversion, parameters, bag replay, the node launcher."""
 
 import os
 
