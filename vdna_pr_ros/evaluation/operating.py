@@ -46,7 +46,7 @@ class OperatingPoint:
 
     @property
     def fraction(self) -> float:
-        """Retrieved / queries."""
+        """Return retrieved / queries."""
         return self.retrieved / max(self.queries, 1)
 
 
