@@ -19,7 +19,7 @@ import time
 import _common  # noqa: F401 (this checkout on sys.path)
 import numpy as np
 
-from vdna_pr_ros.ros.replay import dds_env  # noqa: E402
+from vdna_pr_ros.ros.launcher import dds_env  # noqa: E402
 
 PAIRS = (('reliable', 'best_effort'), ('reliable', 'reliable'), ('best_effort', 'best_effort'))
 

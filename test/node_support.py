@@ -12,7 +12,8 @@ import numpy as np
 from synthetic import route, tiny_calibration  # noqa: F401 (re-exported for node tests)
 
 from vdna_pr_ros.ros import messages
-from vdna_pr_ros.ros.replay import LiveClient, LOCAL_DDS, node_command, start_node
+from vdna_pr_ros.ros.launcher import LOCAL_DDS, node_command, start_node
+from vdna_pr_ros.ros.replay import LiveClient
 
 REPO = Path(__file__).resolve().parents[1]
 _DOMAINS = itertools.count()
