@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+from pathlib import Path
+import subprocess
 import sys
 import time
 
@@ -15,6 +17,7 @@ from vdna_pr_ros.pipeline.live import LivePipeline
 from vdna_pr_ros.pipeline.run_records import Frame
 from vdna_pr_ros.pipeline.runner import LiveRunner
 
+REPO = Path(__file__).resolve().parents[1]
 T0 = 1_600_000_000 * 1_000_000_000
 PERIOD = 250_000_000
 N = 24
@@ -62,7 +65,6 @@ def run(cfg, frames, threaded=False, stamps=None):
 def test_in_order_runner_closes_the_loop_without_ros(walk_twice):
     frames, calib = walk_twice
     outputs, status = run(online_config(calib), frames)
-    assert 'rclpy' not in sys.modules  # the core runs without ROS
     assert len(outputs) == 2 * N - L + 1  # one output per full window, none dropped
     assert [o.result.stamp_ns for o in outputs] == sorted(o.result.stamp_ns for o in outputs)
     assert (status.received, status.processed, status.windows) == (2 * N, 2 * N, len(outputs))
@@ -78,6 +80,12 @@ def test_in_order_runner_closes_the_loop_without_ros(walk_twice):
     assert outputs[-1].acceptance.accept_distance == 1e-4
     assert outputs[-1].matching.sequence_length == 1
     assert not outputs[-1].verification.enabled
+
+
+def test_the_runner_imports_no_ros():
+    code = ('import sys, vdna_pr_ros.pipeline.runner, vdna_pr_ros.pipeline.assembly; '
+            "sys.exit('rclpy' in sys.modules)")
+    assert subprocess.run([sys.executable, '-c', code], cwd=REPO).returncode == 0
 
 
 def test_threaded_runner_gives_the_in_order_results(walk_twice):
