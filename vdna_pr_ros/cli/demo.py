@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 from pathlib import Path
 import shutil
@@ -218,6 +219,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument('--workdir', help='keep the map, bags and logs here (default: temporary)')
     p.add_argument('--json', help="write the live run's summary to this JSON file")
     p.add_argument('--quiet', action='store_true', help='do not print every candidate')
+    p.add_argument('--in-order', action='store_true', help="run the node's runner in this "
+                   'process, frame by frame, without DDS (deterministic: nothing dropped, '
+                   'verification without a time budget)')
     return p
 
 
@@ -344,6 +348,8 @@ def command(args: argparse.Namespace, work: Path) -> int:
     overrides = {'node.map_path': str(map_path), 'node.image_topic': queries.topic,
                  'node.image_transport': queries.transport, 'node.qos': 'reliable',
                  'node.top_k': args.top_k, 'node.accept_distance': accept}
+    if args.in_order:
+        return _run_in_order(args, plan, db, queries, overrides)
     exe = node_executable()
     cmd = launcher.node_command(params_file(), overrides, exe)
     print(f'$ {" ".join(cmd)}', flush=True)
@@ -385,18 +391,66 @@ def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
     run = live.LiveRun(list(client.docs), len(client.invalid),
                        client.diagnostics[-1] if client.diagnostics else None,
                        len(queries.messages), plan['rate'], took)
-    summary = live.summarise(run, frame_of, map_frames, args.tolerance, frame_gt,
+    _report(args, plan, run, frame_of, map_frames)
+    if proc.poll() is not None:
+        print(f'the node exited early with code {proc.returncode}; see {log_path}',
+              file=sys.stderr)
+        return 1
+    return 0 if run.docs else 1
+
+
+def _report(args, plan: dict, run, frame_of: dict, map_frames: np.ndarray) -> None:
+    """Print the run's summary (and write it to --json)."""
+    from vdna_pr_ros.evaluation import live
+    summary = live.summarise(run, frame_of, map_frames, args.tolerance, plan.get('frame_gt'),
                              plan.get('ground_truth', ''))
     print(live.format_summary(summary, plan['label']), flush=True)
     if args.json:
         doc = {**summary.to_dict(), 'label': plan['label'], 'backbone': plan['backbone']}
         Path(args.json).write_text(json.dumps(doc, indent=2))
         print(f'wrote {args.json}')
-    if proc.poll() is not None:
-        print(f'the node exited early with code {proc.returncode}; see {log_path}',
-              file=sys.stderr)
-        return 1
-    return 0 if run.docs else 1
+
+
+def _run_in_order(args, plan: dict, db, queries, overrides: dict) -> int:
+    """
+    Run the node's pipeline and runner in this process, in order, without DDS (--in-order).
+
+    The same code path as the node's (parameters from config/vpr_node.yaml plus the demo's),
+    every frame processed and verified before the next: what the live figures converge to
+    when nothing is dropped.
+    """
+    from vdna_pr_ros.config import load_config
+    from vdna_pr_ros.evaluation import live
+    from vdna_pr_ros.pipeline.live import LivePipeline
+    from vdna_pr_ros.pipeline.run_records import Frame
+    from vdna_pr_ros.pipeline.runner import run_in_order
+    from vdna_pr_ros.ros import candidates, messages, params
+    cfg = params.config_from_values(overrides, load_config(params_file()))
+    frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    map_frames = np.asarray(db.frame_indices)
+    docs: list[dict] = []
+
+    def publish(out) -> None:
+        docs.append(candidates.document_of(out))
+        if not args.quiet:
+            print(live.describe_doc(docs[-1], frame_of, map_frames, args.tolerance,
+                                    plan.get('frame_gt')), flush=True)
+
+    def frames():
+        for msg in queries.messages:
+            stamp = messages.time_to_ns(msg.header.stamp)
+            yield Frame(messages.image_to_rgb(msg, f'{queries.topic} stamp {stamp}',
+                                              cfg.node.max_image_pixels),
+                        stamp, msg.header.frame_id)
+    print(f'running {len(queries.messages)} {queries.msgtype} messages from '
+          f'{plan["query_spec"].path} through the runner in order (no DDS) ...', flush=True)
+    start = time.monotonic()
+    status = run_in_order(LivePipeline(cfg), frames(), publish, logging.getLogger('vpr_node'))
+    diagnostics = {k: str(v) for k, v in status.values().items()}
+    run = live.LiveRun(docs, 0, diagnostics, len(queries.messages), plan['rate'],
+                       time.monotonic() - start)
+    _report(args, plan, run, frame_of, map_frames)
+    return 0 if docs else 1
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ActivationError, VdnaPrError
@@ -316,6 +316,27 @@ class LiveRunner:
             return
         self.log.logger.warning(f'saved a rescue copy of the map ({size} entries) to '
                                 f'{rescue}')
+
+
+def run_in_order(pipeline: LivePipeline, frames: Iterable[Frame], publish: Publish,
+                 logger: Any) -> RunnerStatus:
+    """
+    Run ``frames`` through the live runner in order (no threads, no drops, no time budget).
+
+    What the node would publish for a camera slow enough never to drop a frame, computed by
+    the node's own code path; the map is saved at the end when ``node.save_map_on_shutdown``
+    is set. Returns the runner's final status.
+    """
+    runner = LiveRunner(pipeline, publish, logger, threaded=False)
+    for frame in frames:
+        frame.received = frame.received or time.monotonic()
+        if runner.admit(frame.stamp_ns):
+            runner.submit(frame)
+    status = runner.status()
+    code = runner.close()
+    if code:
+        raise VdnaPrError('the in-order run could not save or close its map (see the log)')
+    return status
 
 
 def one_line(err: BaseException) -> str:
