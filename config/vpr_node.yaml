@@ -1,5 +1,6 @@
 # Parameters of vpr_node (vdna_pr_ros). Generated from vdna_pr_ros/config.py by
-# vdna_pr_ros.ros.params.params_yaml(); load with
+#   python -m vdna_pr_ros.config_yaml > config/vpr_node.yaml
+# Load with
 #   ros2 run vdna_pr_ros vpr_node --ros-args --params-file config/vpr_node.yaml
 # [ro] = read-only: set it at start-up, a change needs a restart.
 /**:

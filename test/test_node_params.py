@@ -13,6 +13,7 @@ from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import DescribeParameters, GetParameters, SetParameters
 import yaml
 
+from vdna_pr_ros import config_yaml
 from vdna_pr_ros.config import Config, load_config
 from vdna_pr_ros.ros import params
 
@@ -24,7 +25,6 @@ def test_every_schema_field_is_a_described_parameter():
     expected = {f'{section}.{f.name}' for section, cls in params.SECTIONS.items()
                 for f in dataclasses.fields(cls)}
     assert set(specs) == expected
-    assert set(params.RULES) == expected
     for spec in specs.values():
         assert spec.description, spec.name
         desc = spec.descriptor()
@@ -34,8 +34,8 @@ def test_every_schema_field_is_a_described_parameter():
 
 
 def test_yaml_is_current_and_loads_as_the_defaults():
-    assert YAML.read_text() == params.params_yaml(), \
-        'config/vpr_node.yaml is stale: regenerate it with vdna_pr_ros.ros.params.params_yaml()'
+    assert YAML.read_text() == config_yaml.render(), \
+        'config/vpr_node.yaml is stale: python -m vdna_pr_ros.config_yaml > config/vpr_node.yaml'
     data = yaml.safe_load(YAML.read_text())
     assert list(data) == ['/**'] and 'ros__parameters' in data['/**']
     cfg = load_config(YAML)

@@ -3,6 +3,11 @@ One configuration schema, shared by YAML files, CLI options and ROS node paramet
 
 Every section is a flat dataclass of scalars and lists so that it maps one-to-one onto ROS
 parameters (``section.field``) and onto YAML (``section: {field: value}``).
+
+The schema is the single source of what a field means: the ``#:`` comment above a field is
+its help text (CLI ``--help``, node parameter description, ``config/vpr_node.yaml``), and
+:func:`setting` attaches its valid range, its choices and whether the running node may change
+it. :mod:`vdna_pr_ros.config_fields` reads both back; nothing else keeps a table of fields.
 """
 
 from __future__ import annotations
@@ -16,25 +21,46 @@ import yaml
 
 from vdna_pr_ros.errors import ConfigError
 
+#: The sections the node declares as parameters (``section.field``), in declaration order.
+NODE_SECTIONS = ('node', 'backbone', 'vdna', 'descriptor', 'matching', 'verify')
+
+
+def setting(default: Any, *, between: tuple[float, float] | None = None,
+            choices: tuple[str, ...] = (), node_choices: tuple[str, ...] | None = None,
+            dynamic: bool = False) -> Any:
+    """
+    Return a dataclass field with ``default`` and what else the schema knows of it.
+
+    ``between``: the valid closed range ``(lo, hi)``; ``choices``: the valid values;
+    ``node_choices``: the node's narrower set where it supports fewer (default: ``choices``);
+    ``dynamic``: the running node applies a change (else the parameter is read-only: it shapes
+    the model, the map or the topics, and a change needs a restart). A plain field is a
+    read-only one without range or choices.
+    """
+    meta = {'between': between, 'choices': tuple(choices),
+            'node_choices': tuple(choices if node_choices is None else node_choices),
+            'dynamic': dynamic}
+    return field(default=default, metadata=meta)
+
 
 @dataclass
 class BackboneConfig:
     """Which frozen feature extractor to run and which of its layers to read."""
 
     #: ``onnx`` (any ONNX graph), ``dinov2`` (HF dir / hub id or official .pth), ``tiny-random``.
-    kind: str = 'onnx'
+    kind: str = setting('onnx', choices=('dinov2', 'onnx', 'tiny-random'))
     #: .onnx file, HF-format directory or hub id, or a facebookresearch ``.pth`` checkpoint.
     weights: str = ''
     #: DINOv2 size: vits14, vitb14, vitl14, vitg14 (ignored by other kinds).
-    arch: str = 'vitb14'
+    arch: str = setting('vitb14', choices=('vits14', 'vitb14', 'vitl14', 'vitg14'))
     #: Layer names to read; empty means the backbone's default list.
     layers: list[str] = field(default_factory=list)
     #: Square input side in pixels (DINOv2: a multiple of 14).
-    image_size: int = 224
+    image_size: int = setting(224, between=(8, 4096))
     #: Images per forward pass.
-    batch_size: int = 8
+    batch_size: int = setting(8, between=(1, 1024))
     #: CPU threads for the backbone (0 = library default).
-    threads: int = 0
+    threads: int = setting(0, between=(0, 1024))
 
     @classmethod
     def from_spec(cls, spec: str, **overrides: Any) -> 'BackboneConfig':
@@ -48,11 +74,11 @@ class VdnaConfig:
     """Visual DNA: per-neuron histograms over a window of consecutive frames."""
 
     #: Histogram bins per neuron (paper: 500).
-    bins: int = 500
+    bins: int = setting(500, between=(2, 100_000))
     #: Frames per window (paper: L = 5).
-    seq_len: int = 5
+    seq_len: int = setting(5, between=(1, 10_000))
     #: Calibration range expansion around the measured [min, max] (VDNA convention: 1.2).
-    range_scale: float = 1.2
+    range_scale: float = setting(1.2, between=(1.0, 100.0))
     #: Calibration artefact path (empty: calibrate on the fly where a tool allows it).
     calibration: str = ''
 
@@ -71,7 +97,7 @@ class DescriptorConfig:
     #: Neuron selection: ``all``, a layer index ``12``, a range ``9:12``, or layer names.
     selection: str = 'all'
     #: Quantiles per neuron for the training-free quantile encoder.
-    quantiles: int = 4
+    quantiles: int = setting(4, between=(1, 10_000))
 
 
 @dataclass
@@ -195,35 +221,36 @@ class MatchingConfig:
     normalisation: str = 'standardise'
     #: Query statistics: causal (running estimate, the node's) or batch (whole traverse,
     #: studies only).
-    query_stats: str = 'causal'
+    query_stats: str = setting('causal', choices=('causal', 'batch'),
+                               node_choices=('causal',))
     #: Pseudo-count of the map statistics that warm-start the running query estimate
     #: (windows).
-    warmup: int = 20
+    warmup: int = setting(20, between=(0, 1_000_000))
     #: Effective memory of the running estimate in windows (0 = all windows since the start).
-    memory: int = 0
+    memory: int = setting(0, between=(0, 1_000_000_000))
     #: Consecutive query windows D whose distances a place's sequence score aggregates
     #: (1 = single window).
-    sequence_length: int = 25
+    sequence_length: int = setting(25, between=(1, 1000))
     #: Slowest speed ratio searched (map entries advanced per query window).
-    speed_min: float = 0.8
+    speed_min: float = setting(0.8, between=(0.01, 100.0))
     #: Fastest speed ratio searched.
-    speed_max: float = 1.25
+    speed_max: float = setting(1.25, between=(0.01, 100.0))
     #: Speed ratios searched between speed_min and speed_max (geometric steps).
-    speed_steps: int = 5
+    speed_steps: int = setting(5, between=(1, 100))
     #: Nearest entries per query window kept for sequence rescoring (per-frame cost).
-    shortlist: int = 50
+    shortlist: int = setting(50, between=(1, 10_000))
     #: Accept when the best sequence score is at most this (1 = no limit).
-    accept_score: float = 1.0
+    accept_score: float = setting(1.0, between=(0.0, 1.0), dynamic=True)
     #: Accept when best / best-outside-its-neighbourhood score is at most this (-1 = the
     #: map's calibrated threshold, else the one calibrated on Nordland; 1 = off).
-    accept_ratio: float = -1.0
+    accept_ratio: float = setting(-1.0, between=(-1.0, 1.0), dynamic=True)
     #: Map entries on each side of the best that the ratio test and agreement treat as the
     #: same place.
-    neighbourhood: int = 10
+    neighbourhood: int = setting(10, between=(0, 1_000_000))
     #: k of k-of-m agreement: the current best must agree with k of the last m detections.
-    agree_k: int = 3
+    agree_k: int = setting(3, between=(1, 1000))
     #: m of k-of-m agreement (1 = off).
-    agree_m: int = 3
+    agree_m: int = setting(3, between=(1, 1000))
 
 
 @dataclass
@@ -233,53 +260,53 @@ class NodeConfig:
     #: Camera topic to subscribe to.
     image_topic: str = '/camera/image_raw'
     #: ``raw`` (sensor_msgs/Image) or ``compressed`` (sensor_msgs/CompressedImage).
-    image_transport: str = 'raw'
+    image_transport: str = setting('raw', choices=('raw', 'compressed'))
     #: ``best_available`` (reliable with reliable publishers, so large raw frames arrive;
     #: best effort once a best-effort camera appears), ``sensor_data`` (best effort) or
     #: ``reliable``.
-    qos: str = 'best_available'
+    qos: str = setting('best_available', choices=('best_available', 'sensor_data', 'reliable'))
     #: Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
     map_path: str = ''
     #: frame_id of candidate poses (PoseArray header).
-    map_frame: str = 'map'
+    map_frame: str = setting('map', dynamic=True)
     #: Candidates published per query.
-    top_k: int = 5
+    top_k: int = setting(5, between=(1, 1000), dynamic=True)
     #: Also require the best candidate's single-window distance (normalised space) to be at
     #: most this before accepting it (0 = no distance gate; see the matching section).
-    accept_distance: float = 0.0
+    accept_distance: float = setting(0.0, between=(0.0, 1e9), dynamic=True)
     #: Seconds: frames closer than this to the last one used are skipped (0 = use all).
-    min_stamp_gap: float = 0.0
+    min_stamp_gap: float = setting(0.0, between=(0.0, 3600.0), dynamic=True)
     #: Seconds: a larger stamp gap between frames restarts the window (0 = never).
-    max_frame_gap: float = 2.0
+    max_frame_gap: float = setting(2.0, between=(0.0, 3600.0), dynamic=True)
     #: Online loop closure: add the node's own windows to the map while driving.
-    online: bool = False
+    online: bool = setting(False, dynamic=True)
     #: Online: add every N-th window.
-    add_every: int = 1
+    add_every: int = setting(1, between=(1, 1_000_000), dynamic=True)
     #: Online: add a window once the robot moved this far (metres, needs odom_topic; 0 = off).
-    add_every_metres: float = 0.0
+    add_every_metres: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
     #: nav_msgs/Odometry topic giving poses for entries added online (empty = none).
     odom_topic: str = ''
     #: Online: entries added less than this many seconds before the query are not searched.
-    exclude_recent_s: float = 30.0
+    exclude_recent_s: float = setting(30.0, between=(0.0, 1e9), dynamic=True)
     #: Online: the newest N entries added online are not searched.
-    exclude_recent_entries: int = 0
+    exclude_recent_entries: int = setting(0, between=(0, 1_000_000_000), dynamic=True)
     #: Map file written at shutdown and by ~/save_map (empty: no save at shutdown, and
     #: ~/save_map writes map_path).
-    save_map_on_shutdown: str = ''
+    save_map_on_shutdown: str = setting('', dynamic=True)
     #: Let saves replace a file that holds another map (else refused; at shutdown the map
     #: goes to a timestamped file beside it instead).
-    overwrite_map: bool = False
+    overwrite_map: bool = setting(False, dynamic=True)
     #: Publish ~/match_image (query and best match side by side).
-    publish_match_image: bool = False
+    publish_match_image: bool = setting(False, dynamic=True)
     #: Seconds between /diagnostics messages.
-    diagnostics_period: float = 1.0
+    diagnostics_period: float = setting(1.0, between=(0.01, 3600.0), dynamic=True)
     #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.
-    max_image_pixels: int = 50_000_000
+    max_image_pixels: int = setting(50_000_000, between=(1, 1_000_000_000), dynamic=True)
     #: Map search (node and vdna-pr-eval --map): flat (exact), approx (IVF shortlist + exact
     #: re-ranking) or auto.
-    index: str = 'auto'
+    index: str = setting('auto', choices=('auto', 'flat', 'approx'))
     #: With index auto: entries from which the approximate index is used (trained once).
-    index_approx_above: int = 5000
+    index_approx_above: int = setting(5000, between=(2, 1_000_000_000))
     #: vdna-quantile: keep the window as per-activation bin indices with incremental sums
     #: (bit-identical descriptors, several times less work per frame); false: the reference
     #: dense-count window. Other methods always use the reference window.
@@ -287,7 +314,7 @@ class NodeConfig:
     #: Worker threads per frame: 2 runs the backbone of the next frame beside the window,
     #: search and publishing of this one (stamp order kept), and backbone.threads 0 then
     #: means all CPUs but one; 1: one thread does everything.
-    pipeline_threads: int = 2
+    pipeline_threads: int = setting(2, between=(1, 2))
     #: Shared map store for online entries: '' = the node's own map (map_path + online
     #: entries in memory, as before); 'milvus:fleet.db' (embedded), 'milvus:http://HOST:19530'
     #: (server shared by robots), or 'file:map.pt'. Searched beside the prebuilt map.
@@ -297,7 +324,7 @@ class NodeConfig:
     #: Session name stored with this node's entries ('' = robot_id + the start time).
     session_id: str = ''
     #: With map_store: search only other robots' entries (else also this robot's older ones).
-    store_other_robots_only: bool = False
+    store_other_robots_only: bool = setting(False, dynamic=True)
 
 
 @dataclass
@@ -307,46 +334,46 @@ class VerifyConfig:
     #: Verify the best candidates geometrically (needs local features in the map).
     enabled: bool = True
     #: Local features stored per map entry and extracted per query: orb, sift, or none.
-    features: str = 'orb'
+    features: str = setting('orb', choices=('orb', 'sift', 'none'))
     #: Most local features per image (RTAB-Map Vis/MaxFeatures and ORB-SLAM: 1000).
-    max_features: int = 1000
+    max_features: int = setting(1000, between=(8, 100_000))
     #: Images are shrunk so that their longer side is at most this (pixels) before detection.
-    max_side: int = 640
+    max_side: int = setting(640, between=(32, 16384))
     #: Images whose shorter side is below this (pixels) are not verifiable (ORB's border is 31).
-    min_side: int = 96
+    min_side: int = setting(96, between=(1, 16384))
     #: Lowe ratio test: best match distance below this times the second best (RTAB-Map: 0.8).
-    ratio: float = 0.8
+    ratio: float = setting(0.8, between=(0.0, 1.0), dynamic=True)
     #: Keep only mutual best matches (cross-check) after the ratio test.
-    mutual: bool = True
+    mutual: bool = setting(True, dynamic=True)
     #: RANSAC inlier threshold in pixels of the detection image (ORB-SLAM's 95 % epipolar test
     #: at 1 px noise: 1.96).
-    ransac_px: float = 2.0
+    ransac_px: float = setting(2.0, between=(0.01, 100.0), dynamic=True)
     #: RANSAC iterations at most.
-    ransac_iters: int = 2000
+    ransac_iters: int = setting(2000, between=(1, 1_000_000), dynamic=True)
     #: A candidate is verified with at least this many RANSAC inliers (RTAB-Map Vis/MinInliers).
-    min_inliers: int = 20
+    min_inliers: int = setting(20, between=(8, 100_000), dynamic=True)
     #: Candidates verified per query, best descriptor distance first.
-    top_k: int = 5
+    top_k: int = setting(5, between=(0, 1000), dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
     #: window claims that the query frame k before its newest shows the map frame k before
     #: the entry's, the sequence that each earlier query window showed the map window on the
     #: candidate's matched path (verification.window). 0 = every claimed pair (up to
     #: matching.sequence_length + L - 1), L = the window's own, 1 = the newest frames only.
-    window_pairs: int = 0
+    window_pairs: int = setting(0, between=(0, 10_000), dynamic=True)
     #: Milliseconds of verification per query; candidates left when it is spent are skipped.
-    budget_ms: float = 100.0
+    budget_ms: float = setting(100.0, between=(0.0, 1e6), dynamic=True)
     #: Order candidates verified first (each group by descriptor distance). Off by default:
     #: the acceptance decision belongs to the sequence-best candidate, so a re-rank that
     #: changes rank 1 withdraws it (see pipeline/live.py).
-    rerank: bool = False
+    rerank: bool = setting(False, dynamic=True)
     #: Focal length x in pixels of the source images (0: unknown; no relative pose then).
-    fx: float = 0.0
+    fx: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
     #: Focal length y in pixels (0: unknown).
-    fy: float = 0.0
+    fy: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
     #: Principal point x in pixels (0: unknown).
-    cx: float = 0.0
+    cx: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
     #: Principal point y in pixels (0: unknown).
-    cy: float = 0.0
+    cy: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
     #: Node: sensor_msgs/CameraInfo topic giving the intrinsics (empty: use fx, fy, cx, cy).
     camera_info_topic: str = ''
 

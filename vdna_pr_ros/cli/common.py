@@ -8,32 +8,24 @@ import sys
 from typing import Callable
 
 from vdna_pr_ros.artefacts import check_output_path
+from vdna_pr_ros.cli.schema_options import (
+    add_schema_options, apply_schema_options, option_names, schema_options)
 from vdna_pr_ros.config import BackboneConfig, Config, load_config
 from vdna_pr_ros.errors import ConfigError, VdnaPrError
 from vdna_pr_ros.pipeline.traverse import SourceSpec
 from vdna_pr_ros.signals import guard, RAISE
 
 
-#: CLI options that set one schema field: flag -> (section, field, help). Their type is the
-#: field's; ``--backbone`` and ``--layers`` (parsed values) are added separately.
-SCHEMA_OPTIONS: dict[str, tuple[str, str, str]] = {
-    '--arch': ('backbone', 'arch', 'DINOv2 size: vits14, vitb14, vitl14, vitg14'),
-    '--image-size': ('backbone', 'image_size', 'backbone input side in pixels'),
-    '--batch-size': ('backbone', 'batch_size', 'images per backbone forward'),
-    '--threads': ('backbone', 'threads', 'CPU threads for the backbone'),
-    '--bins': ('vdna', 'bins', 'histogram bins per neuron (paper: 500)'),
-    '--seq-len': ('vdna', 'seq_len', 'frames per window L (paper: 5)'),
-    '--calibration': ('vdna', 'calibration', 'calibration file from vdna-pr-calibrate'),
-    '--method': ('descriptor', 'method', 'descriptor method (see vdna-pr-eval --list-methods)'),
-    '--checkpoint': ('descriptor', 'checkpoint', 'encoder checkpoint for vdna-pr methods'),
-    '--selection': ('descriptor', 'selection',
-                    'neuron selection: all, 12, 9:12, -1 or layer names'),
-    '--quantiles': ('descriptor', 'quantiles', 'quantiles per neuron (vdna-quantile)'),
-}
-
-
-def _dest(flag: str) -> str:
-    return flag[2:].replace('-', '_')
+#: Options that set one field each of the sections that describe windows; ``--backbone``
+#: (a ``kind:weights`` spec, two fields) is added beside them.
+CONFIG_OPTIONS = schema_options(
+    'backbone.arch', 'backbone.layers', 'backbone.image_size', 'backbone.batch_size',
+    'backbone.threads', 'vdna.bins', 'vdna.seq_len', 'vdna.calibration', 'descriptor')
+#: Options of the ``verify`` section; ``--intrinsics`` (four fields) is added beside them.
+VERIFY_OPTIONS = schema_options(
+    'verify.features', 'verify.max_features', 'verify.min_inliers', 'verify.top_k',
+    'verify.window_pairs',
+    flags={'verify.features': '--local-features', 'verify.top_k': '--verify-top-k'})
 
 
 def add_config_options(parser: argparse.ArgumentParser) -> None:
@@ -43,15 +35,17 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--backbone', help='backbone as kind:weights, e.g. '
                        'onnx:../shared/models/mobilenet_v2_1.0_224.onnx, '
                        'dinov2:facebook/dinov2-base, dinov2:dinov2_vitb14_pretrain.pth, '
-                       'tiny-random')
-    group.add_argument('--layers', help='comma-separated backbone layer names to read')
-    defaults = Config()
-    for flag, (section, name, text) in SCHEMA_OPTIONS.items():
-        kind = type(getattr(getattr(defaults, section), name))
-        group.add_argument(flag, type=kind, help=f'{text} ({section}.{name})')
+                       'tiny-random (backbone.kind, backbone.weights)')
+    add_schema_options(group, CONFIG_OPTIONS)
     group.add_argument('--min-calibration-frames', type=int, default=None,
                        help='fewest images a domain calibration may use (default 5; below 50 '
                        'a warning)')
+
+
+def config_option_names() -> dict[str, str]:
+    """``{section.field: option}`` of every field that :func:`add_config_options` sets."""
+    return {'backbone.kind': '--backbone', 'backbone.weights': '--backbone',
+            **option_names(CONFIG_OPTIONS)}
 
 
 def config_from_args(args: argparse.Namespace) -> Config:
@@ -60,41 +54,21 @@ def config_from_args(args: argparse.Namespace) -> Config:
     if args.backbone:
         spec = BackboneConfig.from_spec(args.backbone)
         cfg.backbone.kind, cfg.backbone.weights = spec.kind, spec.weights
-    for flag, (section, name, _) in SCHEMA_OPTIONS.items():
-        value = getattr(args, _dest(flag))
-        if value is not None:
-            setattr(getattr(cfg, section), name, value)
-    if args.layers:
-        cfg.backbone.layers = [name.strip() for name in args.layers.split(',') if name.strip()]
-    return cfg
+    return apply_schema_options(args, cfg, CONFIG_OPTIONS)
 
 
 def add_verify_options(parser: argparse.ArgumentParser) -> None:
     """Options of the ``verify`` section (local features, geometric verification)."""
     group = parser.add_argument_group('geometric verification (verify section)')
-    group.add_argument('--local-features', choices=('orb', 'sift', 'none'),
-                       help='local features per map entry / query (default orb)')
-    group.add_argument('--max-features', type=int, help='local features per image (1000)')
-    group.add_argument('--min-inliers', type=int,
-                       help='RANSAC inliers for a verified candidate (20)')
-    group.add_argument('--verify-top-k', type=int, help='candidates verified per query (5)')
-    group.add_argument('--window-pairs', type=int,
-                       help='claimed frame pairs tried per candidate, newest first (0 = all: '
-                       'the window and, with sequence matching, the earlier windows along the '
-                       "candidate's path; L = the window's own; 1 = newest frames only; "
-                       'default 0)')
+    add_schema_options(group, VERIFY_OPTIONS)
     group.add_argument('--intrinsics', help='fx,fy,cx,cy of the source images in pixels: '
-                       'relative poses from the essential matrix')
+                       'relative poses from the essential matrix (verify.fx, verify.fy, '
+                       'verify.cx, verify.cy)')
 
 
 def verify_from_args(args: argparse.Namespace, cfg: Config) -> None:
     """Apply the verification options given on the command line to ``cfg.verify``."""
-    overrides = {'features': args.local_features, 'max_features': args.max_features,
-                 'min_inliers': args.min_inliers, 'top_k': args.verify_top_k,
-                 'window_pairs': args.window_pairs}
-    for name, value in overrides.items():
-        if value is not None:
-            setattr(cfg.verify, name, value)
+    apply_schema_options(args, cfg, VERIFY_OPTIONS)
     if args.intrinsics:
         try:
             fx, fy, cx, cy = (float(v) for v in args.intrinsics.split(','))

@@ -8,8 +8,8 @@ import sys
 import numpy as np
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_verify_options,
-                                    config_from_args, run_main, source_from_args,
-                                    verify_from_args)
+                                    config_from_args, config_option_names, run_main,
+                                    source_from_args, verify_from_args)
 from vdna_pr_ros.cli.matching_options import add_matching_options, apply_matching_options
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.evaluation import (evaluate_ranking, format_table, make_results, RECALL_VALUES,
@@ -127,14 +127,8 @@ def command(args: argparse.Namespace) -> int:
         return _report(args, results, (gt, *sides), gt)
 
 
-#: Options that name a map-defining setting, as ``section.field`` -> option.
-MAP_OPTIONS = {'backbone.kind': '--backbone', 'backbone.weights': '--backbone',
-               'backbone.arch': '--arch', 'backbone.layers': '--layers',
-               'backbone.image_size': '--image-size', 'backbone.batch_size': '--batch-size',
-               'backbone.threads': '--threads', 'vdna.bins': '--bins',
-               'vdna.seq_len': '--seq-len', 'descriptor.method': '--method',
-               'descriptor.checkpoint': '--checkpoint', 'descriptor.selection': '--selection',
-               'descriptor.quantiles': '--quantiles'}
+#: Options that name a map-defining setting, as ``section.field`` -> option (from the schema).
+MAP_OPTIONS = config_option_names()
 
 
 def _given(args: argparse.Namespace) -> set[str]:
