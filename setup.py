@@ -17,10 +17,11 @@ setup(
         # the shipped encoder E (vdna_pr_ros/encoder/shipped.py finds it here)
         ('share/' + PACKAGE + '/encoders', glob('encoders/*.pt') + glob('encoders/*.md')),
     ],
-    # The tools are small shell launchers (bin/), not console_scripts: an entry-point wrapper
-    # started outside its environment dies in a 20-line PackageNotFoundError traceback, a
-    # launcher says in one line what to source. Both install into lib/vdna_pr_ros (setup.cfg).
-    scripts=sorted(glob('bin/vdna-pr-*')),
+    # The tools start through one shell launcher (bin/vdna-pr; bin/vdna-pr-<tool> link to it and
+    # install as copies of it), not console_scripts: an entry-point wrapper started outside
+    # its environment dies in a 20-line PackageNotFoundError traceback, the launcher says in one
+    # line what to source. Both install into lib/vdna_pr_ros (setup.cfg).
+    scripts=sorted(glob('bin/vdna-pr*')),
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='vdna_pr_ros developers',
