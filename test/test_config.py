@@ -110,6 +110,10 @@ def test_help_comes_from_the_schema_comments():
     for section in NODE_SECTIONS:
         for f in section_fields(section):
             assert f.text and '``' not in f.text, f.key
+    from vdna_pr_ros.cli import matching_options, train
+    from vdna_pr_ros.cli.common import VERIFY_OPTIONS
+    for option in CONFIG_OPTIONS + VERIFY_OPTIONS + matching_options.OPTIONS + train.OPTIONS:
+        assert option.field.text, f'{option.flag}: {option.key} has no #: comment to show'
 
 
 def test_schema_choices_match_the_code_that_implements_them():

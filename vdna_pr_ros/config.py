@@ -122,10 +122,12 @@ class EncoderConfig:
 class TrainConfig:
     """Triplet training with hard-negative mining (paper III-C)."""
 
+    #: Training epochs (validation and checkpoint after each).
     epochs: int = 5
     lr: float = 1e-3
     weight_decay: float = 1e-2
     margin: float = 0.1
+    #: Random seed of the initialisation, the mining and the sampling.
     seed: int = 0
     #: Mining cache sizes and schedule (paper: 1000 queries, 5000 negatives, 500 kept, 1500).
     cache_queries: int = 1000
@@ -147,6 +149,7 @@ class TrainConfig:
     neg_metres: float = 25.0
     #: Neurons sampled per step (0 = all); a cheap, unbiased way to train on a CPU.
     neurons_per_step: int = 0
+    #: Where best.pt and last.pt go.
     out_dir: str = 'runs/train'
     #: Traverses of one route (image folders or bags, same frame index = same place).
     traverses: list[str] = field(default_factory=list)
@@ -159,7 +162,7 @@ class TrainConfig:
     #: Calibrate on every N-th training frame when no vdna.calibration file is given.
     calibration_every: int = 8
     #: What the triplet loss sees: ``head`` (W's output, paper) or ``codes`` (E's codes).
-    loss_on: str = 'head'
+    loss_on: str = setting('head', choices=('head', 'codes'))
     #: Neurons used to describe windows while mining (0 = all); a fixed random subset.
     mining_neurons: int = 0
     #: Neurons used for the per-epoch validation (0 = all); a fixed random subset.
@@ -179,7 +182,7 @@ class TrainConfig:
     max_minutes: float = 0.0
     #: Loss: ``triplet`` (paper, hard-negative mining) or ``contrastive`` (batch InfoNCE over
     #: places, see vdna_pr_ros/training/contrastive.py).
-    loss: str = 'triplet'
+    loss: str = setting('triplet', choices=('triplet', 'contrastive'))
     #: Places per contrastive step (each seen in two traverses).
     batch_places: int = 128
     #: Contrastive steps per epoch (validation and checkpoint after each epoch).

@@ -53,7 +53,7 @@ def add_schema_options(group: Any, options: Iterable[SchemaOption]) -> None:
     """Add each option to ``group`` (a parser or an argument group); unset ones stay None."""
     for option in options:
         group.add_argument(option.flag, dest=option.dest, default=None,
-                           help=_help(option.field), **_value_kwargs(option.field))
+                           help=help_text(option.field), **_value_kwargs(option.field))
 
 
 def apply_schema_options(args: argparse.Namespace, cfg: Config,
@@ -87,7 +87,7 @@ def _comma_list(text: str) -> list[str]:
     return [item.strip() for item in text.split(',') if item.strip()]
 
 
-def _help(f: SchemaField) -> str:
+def help_text(f: SchemaField) -> str:
     """Return the field's ``#:`` text, key and schema default (``%`` escaped for argparse)."""
     text = f'{f.text.rstrip(".")} [{f.key}; default {_shown(f.default)}]'
     return text.replace('%', '%%')

@@ -19,7 +19,10 @@ import time
 from vdna_pr_ros.artefacts import atomic_path
 from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.cli.common import check_outputs, run
+from vdna_pr_ros.cli.schema_options import (
+    add_schema_options, apply_schema_options, help_text, schema_options)
 from vdna_pr_ros.config import Config, load_config
+from vdna_pr_ros.config_fields import schema_field
 from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
 from vdna_pr_ros.encoder.shipped import inference_copy
 from vdna_pr_ros.errors import ConfigError
@@ -33,26 +36,24 @@ from vdna_pr_ros.training.windows import make_windows
 from vdna_pr_ros.vdna.calibration import Calibration
 
 LOG = logging.getLogger('vdna-pr-train')
+#: The ``train`` fields a run overrides most (each overrides the config file).
+OPTIONS = schema_options('train.split_after', 'train.out_dir', 'train.epochs',
+                         'train.max_minutes', 'train.loss_on', 'train.seed', 'train.loss')
 
 
 def parser() -> argparse.ArgumentParser:
     """Command-line options (each overrides the config file)."""
     p = argparse.ArgumentParser(prog='vdna-pr-train', description=__doc__.strip().splitlines()[0])
     p.add_argument('--config', required=True, help='YAML config (e.g. config/train_nordland.yaml)')
-    p.add_argument('--traverses', nargs='+', help='traverses of one route (folders or bags)')
-    p.add_argument('--split-after', help='last training frame name; later frames validate')
-    p.add_argument('--out-dir', help='where best.pt and last.pt go')
+    # several values after one flag (not the generated comma list): paths may hold commas
+    p.add_argument('--traverses', nargs='+', help=help_text(schema_field('train.traverses')))
     p.add_argument('--save', help='also copy the best checkpoint to this path')
     p.add_argument('--export', help='also write the best E alone (no W, no resume state) as an '
                    'inference artefact accepting any calibration of the same backbone and '
                    'layers (how encoders/ is made)')
     p.add_argument('--export-head', action='store_true',
                    help='keep W in the --export file (for the vdna-pr-w rows; not shipped)')
-    p.add_argument('--epochs', type=int)
-    p.add_argument('--max-minutes', type=float, help='stop after this much training time')
-    p.add_argument('--loss-on', choices=['head', 'codes'])
-    p.add_argument('--seed', type=int)
-    p.add_argument('--loss', choices=['triplet', 'contrastive'])
+    add_schema_options(p, OPTIONS)
     p.add_argument('--resume', action='store_true', help='continue <out_dir>/last.pt')
     p.add_argument('--no-progress', action='store_true', help='no tqdm bars')
     p.add_argument('-v', '--verbose', action='store_true')
@@ -60,12 +61,9 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _apply(cfg: Config, args: argparse.Namespace) -> Config:
-    overrides = {'traverses': args.traverses, 'split_after': args.split_after,
-                 'out_dir': args.out_dir, 'epochs': args.epochs, 'max_minutes': args.max_minutes,
-                 'loss_on': args.loss_on, 'seed': args.seed, 'loss': args.loss}
-    for name, value in overrides.items():
-        if value is not None:
-            setattr(cfg.train, name, value)
+    if args.traverses is not None:
+        cfg.train.traverses = args.traverses
+    apply_schema_options(args, cfg, OPTIONS)
     if len(cfg.train.traverses) < 2:
         raise ConfigError(f'train.traverses {cfg.train.traverses!r}: give at least two '
                           'traverses of the same route (e.g. Nordland summer and winter)')
