@@ -7,7 +7,8 @@ parameters (``section.field``) and onto YAML (``section: {field: value}``).
 The schema is the single source of what a field means: the ``#:`` comment above a field is
 its help text (CLI ``--help``, node parameter description, ``config/vpr_node.yaml``), and
 :func:`setting` attaches its valid range, its choices and whether the running node may change
-it. :mod:`vdna_pr_ros.config_fields` reads both back; nothing else keeps a table of fields.
+it. :mod:`vdna_pr_ros.config_fields` reads both back; nothing else restates what a field
+means (the tools only name the fields they offer as options).
 """
 
 from __future__ import annotations
