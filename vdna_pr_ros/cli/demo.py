@@ -447,7 +447,7 @@ def _run_in_order(args, plan: dict, db, queries, overrides: dict) -> int:
     start = time.monotonic()
     status = run_in_order(LivePipeline(cfg), frames(), publish, logging.getLogger('vpr_node'))
     diagnostics = {k: str(v) for k, v in status.values().items()}
-    run = live.LiveRun(docs, 0, diagnostics, len(queries.messages), plan['rate'],
+    run = live.LiveRun(docs, 0, diagnostics, len(queries.messages), 0.0,
                        time.monotonic() - start)
     _report(args, plan, run, frame_of, map_frames)
     return 0 if docs else 1

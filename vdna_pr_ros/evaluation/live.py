@@ -223,8 +223,10 @@ def _precision_lines(summary: LiveSummary) -> list[str]:
 def format_summary(summary: LiveSummary, label: str = '') -> str:
     """Format the readable end-of-run report."""
     run = summary.run
-    lines = [f'== live run: {label}',
-             f'sent {run.sent} frames at {run.rate_hz:g} Hz in {round(run.took_s, 2)} s; '
+    # rate 0: an in-order run (vdna-pr-demo --in-order), frames taken as fast as processed
+    pace = f'at {run.rate_hz:g} Hz' if run.rate_hz else 'in order (no DDS)'
+    lines = [f'== {"live" if run.rate_hz else "in-order"} run: {label}',
+             f'sent {run.sent} frames {pace} in {round(run.took_s, 2)} s; '
              f'{len(run.docs)} candidate documents received']
     if summary.recall is not None:
         pct = {n: 100 * r for n, r in summary.recall.recall_all_queries.items()}
