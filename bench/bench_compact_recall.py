@@ -37,9 +37,10 @@ from vdna_pr_ros.benchmark.data import method_config, prepare_dataset  # noqa: E
 from vdna_pr_ros.benchmark.spec import load_bench  # noqa: E402
 from vdna_pr_ros.evaluation.ground_truth import gt_from_frame_tolerance  # noqa: E402
 from vdna_pr_ros.evaluation.recall import evaluate_ranking  # noqa: E402
+from vdna_pr_ros.features.windows import window_frame_ids  # noqa: E402
 from vdna_pr_ros.maps.compact import fit_projection  # noqa: E402
 from vdna_pr_ros.maps.search import exact_knn  # noqa: E402
-from vdna_pr_ros.methods import build_method, window_frame_ids  # noqa: E402
+from vdna_pr_ros.methods import build_method  # noqa: E402
 
 
 def _floats(text: str) -> list[float]:

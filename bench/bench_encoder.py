@@ -69,7 +69,8 @@ def _node_rows(onnx: str, repeats: int) -> list[tuple]:
     from vdna_pr_ros.backbones import build_backbone
     from vdna_pr_ros.config import BackboneConfig, DescriptorConfig
     from vdna_pr_ros.encoder.shipped import load_shipped
-    from vdna_pr_ros.methods import build_method, WindowBatch
+    from vdna_pr_ros.features.windows import WindowBatch
+    from vdna_pr_ros.methods import build_method
     from vdna_pr_ros.vdna.calibration import Calibration
 
     backbone = build_backbone(BackboneConfig(kind='onnx', weights=onnx))

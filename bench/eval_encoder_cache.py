@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint  # noqa: E402
 from vdna_pr_ros.encoder.model import code_descriptor  # noqa: E402
-from vdna_pr_ros.pipeline.features import TraverseFeatures  # noqa: E402
+from vdna_pr_ros.features.frames import TraverseFeatures  # noqa: E402
 from vdna_pr_ros.training.data import split_at_name  # noqa: E402
 from vdna_pr_ros.training.windows import make_windows  # noqa: E402
 from vdna_pr_ros.vdna.histogram import normalise  # noqa: E402

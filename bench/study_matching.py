@@ -26,9 +26,9 @@ sys.path.insert(0, str(REPO))  # this checkout's package, with or without env.sh
 
 from vdna_pr_ros.config import MatchingConfig  # noqa: E402
 from vdna_pr_ros.evaluation.precision import precision_summary  # noqa: E402
+from vdna_pr_ros.maps.domain_stats import DomainStats  # noqa: E402
 from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402
 from vdna_pr_ros.matching.acceptance import Acceptor  # noqa: E402
-from vdna_pr_ros.matching.normalisation import DomainStats  # noqa: E402
 from vdna_pr_ros.matching.sequence import SequenceMatcher, speed_ratios  # noqa: E402
 from vdna_pr_ros.matching.stream import map_statistics, MatchingStream  # noqa: E402
 

@@ -16,8 +16,9 @@ from vdna_pr_ros.baselines.vlad import (
     save_seqvlad_checkpoint, SeqVladCalib, SeqVladFrozen)
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
-from vdna_pr_ros.methods import build_method, iter_windows
-from vdna_pr_ros.pipeline.features import extract_features, FrameEncoder, TraverseFeatures
+from vdna_pr_ros.features.frames import extract_features, FrameEncoder, TraverseFeatures
+from vdna_pr_ros.features.windows import iter_windows
+from vdna_pr_ros.methods import build_method
 from vdna_pr_ros.vdna.calibration import calibrate
 from vdna_pr_ros.vdna.histogram import normalise
 from vdna_pr_ros.vdna.quantiles import quantile_codes, quantile_emd

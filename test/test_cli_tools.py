@@ -17,10 +17,10 @@ from vdna_pr_ros.cli import vdna as vdna_cli
 from vdna_pr_ros.cli.common import config_from_args
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
+from vdna_pr_ros.features.frames import FrameEncoder, TraverseFeatures
 from vdna_pr_ros.maps.build import compat_subset, map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.features import FrameEncoder, TraverseFeatures
 from vdna_pr_ros.pipeline.traverse import (
     calibration_for, load_backbone, SourceSpec, traverse_features)
 from vdna_pr_ros.vdna.calibration import Calibration

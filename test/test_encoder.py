@@ -13,8 +13,9 @@ from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint, POLICY_PER_DOMAIN
 from vdna_pr_ros.encoder.model import code_descriptor, NeuronEncoder, TrainingHead
 from vdna_pr_ros.encoder.shipped import inference_copy, load_shipped, SHIPPED_NAME, shipped_path
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
-from vdna_pr_ros.methods import build_method, WindowBatch
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
+from vdna_pr_ros.features.windows import WindowBatch
+from vdna_pr_ros.methods import build_method
 from vdna_pr_ros.vdna.calibration import Calibration
 from vdna_pr_ros.vdna.distances import emd_per_neuron
 from vdna_pr_ros.vdna.histogram import Binner, normalise

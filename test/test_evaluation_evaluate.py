@@ -9,9 +9,9 @@ from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, DatasetError
 from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, rank_windows,
                                              window_ids)
+from vdna_pr_ros.features.windows import TraverseWindows
 from vdna_pr_ros.maps.search import SearchIndex
 from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.streaming import TraverseWindows
 
 META = {'backbone_id': 'b', 'layer_names': ['a'], 'neurons_per_layer': [3], 'bins': 4,
         'calibration_id': 'c'}

@@ -16,8 +16,8 @@ from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.errors import ConfigError, SourceError
 from vdna_pr_ros.evaluation.evaluate import GroundTruthSpec
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.io import open_source, write_image_bag
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import SourceSpec, traverse_features
 from vdna_pr_ros.vdna.calibration import calibrate
 

@@ -15,8 +15,8 @@ from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.config import Config, DescriptorConfig
 from vdna_pr_ros.errors import ActivationError
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.incremental import IncrementalDescriber, make_describer
 from vdna_pr_ros.pipeline.live import LivePipeline
 from vdna_pr_ros.pipeline.streaming import StreamingDescriber
@@ -163,8 +163,9 @@ def test_same_candidates_as_the_reference_path_on_the_shared_bags(gardens_point)
 @pytest.mark.parametrize('name, memory', [('standardise', 0), ('center', 0),
                                           ('standardise', 3)])
 def test_compiled_query_normalisation_is_bit_identical(monkeypatch, name, memory):
+    from vdna_pr_ros.maps.domain_stats import DomainStats
     from vdna_pr_ros.matching import normalisation
-    from vdna_pr_ros.matching.normalisation import DomainStats, QueryNormaliser
+    from vdna_pr_ros.matching.normalisation import QueryNormaliser
     rng = np.random.default_rng(3)
     prior = DomainStats.from_descriptors(rng.normal(size=(30, 50)).astype(np.float32), name)
     queries = (rng.normal(size=(12, 50)) * 2 + 1).astype(np.float32)

@@ -14,7 +14,7 @@ from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.errors import ArtefactFormatError, IncompatibleArtefactError
 from vdna_pr_ros.io.sources import Frame
 from vdna_pr_ros.maps import EntryMeta, MapDatabase
-from vdna_pr_ros.maps.map_db import MAP_FORMAT_VERSION, MAP_KIND
+from vdna_pr_ros.maps.map_file import MAP_FORMAT_VERSION, MAP_KIND
 from vdna_pr_ros.maps.merge import merge_maps
 from vdna_pr_ros.verification import FeatureExtractor, NOT_AVAILABLE, VERIFIED, Verifier
 from vdna_pr_ros.verification.offline import attach_map_features

@@ -17,7 +17,7 @@ from vdna_pr_ros.errors import (
     ArtefactFormatError, ConfigError, DatasetError, IncompatibleArtefactError)
 from vdna_pr_ros.maps import MapDatabase
 from vdna_pr_ros.maps.compact import fit_projection
-from vdna_pr_ros.maps.map_db import MAP_FORMAT_VERSION, MAP_KIND
+from vdna_pr_ros.maps.map_file import MAP_FORMAT_VERSION, MAP_KIND
 from vdna_pr_ros.maps.merge import copy_to_store, merge_maps
 from vdna_pr_ros.maps.search import SearchIndex
 from vdna_pr_ros.maps.store import open_store

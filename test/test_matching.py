@@ -7,9 +7,9 @@ import pytest
 
 from vdna_pr_ros.config import MatchingConfig
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.maps.domain_stats import DomainStats, parse_normalisation
 from vdna_pr_ros.matching.acceptance import Acceptor, ratio_test
-from vdna_pr_ros.matching.normalisation import (DomainStats, parse_normalisation,
-                                                QueryNormaliser, RunningStats)
+from vdna_pr_ros.matching.normalisation import QueryNormaliser, RunningStats
 from vdna_pr_ros.matching.sequence import SequenceMatcher, SequenceResult, speed_ratios
 from vdna_pr_ros.matching.stream import check_matching, match_traverse
 

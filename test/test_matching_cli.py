@@ -9,7 +9,7 @@ from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.cli.demo import synthetic_route
 from vdna_pr_ros.maps.map_db import MapDatabase
-from vdna_pr_ros.matching.map_record import calibrated_ratio, stored_statistics
+from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 
 TINY = ['--backbone', 'tiny-random', '--bins', '16', '--batch-size', '8', '--seq-len', '3']
 

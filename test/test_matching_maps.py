@@ -8,9 +8,10 @@ import pytest
 from vdna_pr_ros.artefacts import load_artefact
 from vdna_pr_ros.config import MatchingConfig
 from vdna_pr_ros.errors import ArtefactFormatError
-from vdna_pr_ros.maps.map_db import MAP_FORMAT_VERSION, MAP_KIND, MapDatabase
-from vdna_pr_ros.matching.map_record import (attach_statistics, calibrated_ratio,
-                                             DEFAULT_RATIO, stored_statistics)
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_file import MAP_FORMAT_VERSION, MAP_KIND
+from vdna_pr_ros.maps.map_record import (attach_statistics, calibrated_ratio,
+                                         DEFAULT_RATIO, stored_statistics)
 from vdna_pr_ros.matching.stream import map_statistics, MatchingStream
 from vdna_pr_ros.pipeline.live_map import LiveMap
 

@@ -16,11 +16,10 @@ from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.features.frames import extract_features, FrameEncoder
+from vdna_pr_ros.features.windows import describe_stream, iter_windows, WindowBatch
 from vdna_pr_ros.maps.map_db import MapDatabase
-from vdna_pr_ros.methods import (build_method, iter_windows, method_class, METHODS, NEEDS,
-                                 WindowBatch)
-from vdna_pr_ros.pipeline.features import extract_features, FrameEncoder
-from vdna_pr_ros.pipeline.streaming import describe_stream
+from vdna_pr_ros.methods import build_method, method_class, METHODS, NEEDS
 from vdna_pr_ros.vdna.calibration import calibrate
 from vdna_pr_ros.vdna.histogram import Binner
 

@@ -12,10 +12,11 @@ import torch
 from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ActivationError
+from vdna_pr_ros.features.frames import extract_features, FrameEncoder
+from vdna_pr_ros.features.windows import StreamingWindow
 from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.features import extract_features, FrameEncoder
 from vdna_pr_ros.pipeline.streaming import (
-    encode_frame, LatestSlot, StageTimer, StreamingDescriber, StreamingWindow)
+    encode_frame, LatestSlot, StageTimer, StreamingDescriber)
 from vdna_pr_ros.vdna.calibration import calibrate
 
 SEQ = 4

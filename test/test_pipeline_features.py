@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, DatasetError
-from vdna_pr_ros.pipeline.features import FeatureWriter, FrameBatch, TraverseFeatures
+from vdna_pr_ros.features.frames import FeatureWriter, FrameBatch, TraverseFeatures
 
 
 def _batch(start: int, n: int, bins: int = 6) -> FrameBatch:

@@ -18,7 +18,8 @@ from vdna_pr_ros.artefacts import (
     atomic_path, check_output_path, load_artefact, save_artefact, tensors_checksum)
 from vdna_pr_ros.errors import ArtefactFormatError, DecodeError, OutputError
 from vdna_pr_ros.io import images
-from vdna_pr_ros.maps.map_db import MAP_FORMAT_VERSION, MapDatabase
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_file import MAP_FORMAT_VERSION
 from vdna_pr_ros.pipeline.live_map import LiveMap, MapOverwriteError
 
 DIM, L = 64, 3

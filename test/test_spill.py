@@ -10,9 +10,10 @@ import torch
 
 from vdna_pr_ros.artefacts import load_artefact, save_artefact, tensors_checksum
 from vdna_pr_ros.errors import ArtefactFormatError
-from vdna_pr_ros.maps.map_db import MAP_KIND, MapDatabase
-from vdna_pr_ros.pipeline import spill
-from vdna_pr_ros.pipeline.spill import DiskRows, is_mapped, release_pages, row_chunks
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_file import MAP_KIND
+from vdna_pr_ros.memory import spill
+from vdna_pr_ros.memory.spill import DiskRows, is_mapped, release_pages, row_chunks
 
 
 def rows(n: int = 50, dim: int = 24, seed: int = 0) -> np.ndarray:

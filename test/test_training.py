@@ -15,7 +15,7 @@ from vdna_pr_ros.cli import train as train_cli
 from vdna_pr_ros.config import BackboneConfig, EncoderConfig, TrainConfig
 from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
 from vdna_pr_ros.errors import DatasetError, IncompatibleArtefactError, TrainingError
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
 from vdna_pr_ros.training.contrastive import ContrastiveTrainer, info_nce
 from vdna_pr_ros.training.curve import plot_history
 from vdna_pr_ros.training.data import calibrate_on, frame_range, load_or_extract, split_at_name

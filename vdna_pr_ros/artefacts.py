@@ -23,6 +23,7 @@ import numpy as np
 
 from vdna_pr_ros.errors import (
     ArtefactFormatError, IncompatibleArtefactError, OutputError, VdnaPrError)
+from vdna_pr_ros.memory.spill import ReleasingWriter
 
 LOG = logging.getLogger(__name__)
 
@@ -147,7 +148,7 @@ def save_artefact(path: str | Path, kind: str, version: int, meta: dict, tensors
     """
     Write ``{'meta': ..., 'tensors': ...}`` atomically with torch.save.
 
-    ``pages`` (a :class:`vdna_pr_ros.pipeline.spill.MappedPages`): tensors lying in those
+    ``pages`` (a :class:`vdna_pr_ros.memory.spill.MappedPages`): tensors lying in those
     memory maps have their pages dropped as they are written (spilled map descriptors).
     """
     import torch  # lazy: lets torch-free modules (evaluation) use atomic_path
@@ -157,7 +158,6 @@ def save_artefact(path: str | Path, kind: str, version: int, meta: dict, tensors
         if pages is None:
             torch.save(payload, tmp)
         else:
-            from vdna_pr_ros.pipeline.spill import ReleasingWriter
             with open(tmp, 'wb') as file:
                 torch.save(payload, ReleasingWriter(file, pages))
 

@@ -1,7 +1,7 @@
 """
 Descriptor methods behind one registry: every ``--method`` of the tools and the node.
 
-A method turns windows of per-frame features (see :mod:`vdna_pr_ros.pipeline.features`) into
+A method turns windows of per-frame features (see :mod:`vdna_pr_ros.features`) into
 descriptors compared with L2, or (for matchers such as exact EMD or SeqSLAM) ranks map entries
 for each query directly. Offline and streaming paths share :meth:`Method.describe_windows`, so a
 map built by ``vdna-pr-map`` and a descriptor computed live by the node are the same numbers.
@@ -16,70 +16,25 @@ SeqSLAM never runs the backbone. :data:`METHODS` maps each name to a lazy builde
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
 import importlib
-from typing import Callable, Iterator
+from typing import Callable
 
 import numpy as np
 import torch
 
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
+from vdna_pr_ros.features.windows import describe_stream, iter_windows, WindowBatch
+from vdna_pr_ros.maps.search import exact_knn
 from vdna_pr_ros.vdna.distances import emd_matrix
 from vdna_pr_ros.vdna.histogram import normalise
 from vdna_pr_ros.vdna.quantiles import quantile_codes_from_counts
 from vdna_pr_ros.vdna.selection import select_neurons
-from vdna_pr_ros.vdna.window import window_sums
 
-#: Windows processed at once offline; bounds memory to chunk x neurons x bins int32.
-WINDOW_CHUNK = 4
 #: What a method may read per frame: histogram counts, pooled (mean) activations, the local
 #: features of one layer, RGB thumbnails.
 NEEDS = frozenset({'counts', 'pooled', 'local', 'thumbs'})
-
-
-@dataclass
-class WindowBatch:
-    """Features of a batch of windows: what every method's descriptor is computed from."""
-
-    counts: torch.Tensor | None   # (W, N, B) int32 summed counts over the window's frames
-    pooled: torch.Tensor | None   # (W, L, N) float32 per-frame mean activations
-    local: torch.Tensor | None    # (W, L, C, P) float16 local features, or None
-    thumbs: np.ndarray | None = None  # (W, L, h, w, 3) uint8
-
-
-def iter_windows(feats: TraverseFeatures, seq_len: int,
-                 chunk: int = WINDOW_CHUNK) -> Iterator[WindowBatch]:
-    """
-    Yield consecutive-frame windows (window i ends at frame i + seq_len - 1) in chunks.
-
-    For whole-traverse readers (exact EMD, training) that index a cached traverse directly;
-    descriptors of a stream go through :func:`vdna_pr_ros.pipeline.streaming.describe_stream`.
-    """
-    n = len(feats)
-    if n < seq_len:
-        raise ConfigError(f'the traverse has {n} frames, fewer than one window of {seq_len}')
-    for start in range(0, n - seq_len + 1, chunk):
-        stop = min(start + chunk, n - seq_len + 1)
-        idx = np.arange(start, stop)[:, None] + np.arange(seq_len)[None, :]
-        span = slice(start, stop + seq_len - 1)
-        # copies: caches are read-only memory maps, torch wants writable arrays
-        counts = pooled = local = thumbs = None
-        if feats.counts is not None:
-            counts = window_sums(torch.from_numpy(np.array(feats.counts[span])), seq_len)
-        if feats.pooled is not None:
-            pooled = torch.from_numpy(np.array(feats.pooled[span])[idx - start])
-        if feats.local is not None:
-            local = torch.from_numpy(np.array(feats.local[span])[idx - start])
-        if feats.thumbs is not None:
-            thumbs = np.array(feats.thumbs[span])[idx - start]
-        yield WindowBatch(counts, pooled, local, thumbs)
-
-
-def window_frame_ids(n_frames: int, seq_len: int) -> np.ndarray:
-    """Frame index each window is identified by: its last (newest) frame."""
-    return np.arange(seq_len - 1, n_frames)
 
 
 class Method(abc.ABC):
@@ -128,7 +83,6 @@ class Method(abc.ABC):
 
     def window_descriptors(self, feats: TraverseFeatures, seq_len: int) -> np.ndarray:
         """(windows, D) float32 descriptors of every window of a traverse (streamed)."""
-        from vdna_pr_ros.pipeline.streaming import describe_stream
         return describe_stream(feats.iter_batches(self.needs), self, seq_len).descriptors
 
     def size_label(self, seq_len: int) -> str | None:
@@ -147,7 +101,6 @@ class Method(abc.ABC):
     def rank(self, map_feats: TraverseFeatures, query_feats: TraverseFeatures, map_len: int,
              query_len: int, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(distances, indices) of the k nearest map windows for each query window."""
-        from vdna_pr_ros.maps.search import exact_knn
         return exact_knn(self.window_descriptors(map_feats, map_len),
                          self.window_descriptors(query_feats, query_len), k)
 

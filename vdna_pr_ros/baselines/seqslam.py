@@ -22,8 +22,9 @@ import torch
 
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.methods import Method, WindowBatch
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
+from vdna_pr_ros.features.windows import WindowBatch
+from vdna_pr_ros.methods import Method
 
 #: (width, height) of the downsampled grey frames (the openSeqSLAM default for Nordland).
 IMAGE_SIZE = (64, 32)

@@ -29,7 +29,7 @@ from vdna_pr_ros.baselines.vlad import (
     save_seqvlad_checkpoint)
 from vdna_pr_ros.config import Config, TrainConfig
 from vdna_pr_ros.errors import DatasetError, TrainingError
-from vdna_pr_ros.pipeline.features import FrameEncoder
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import SourceSpec, traverse_features
 from vdna_pr_ros.training.labels import make_labels
 from vdna_pr_ros.training.mining import MiningCache

@@ -29,8 +29,9 @@ from torch import nn
 from vdna_pr_ros.artefacts import load_artefact, require_match, save_artefact
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, DatasetError
-from vdna_pr_ros.methods import Method, WindowBatch
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
+from vdna_pr_ros.features.windows import WindowBatch
+from vdna_pr_ros.methods import Method
 from vdna_pr_ros.vdna.selection import selected_layers
 
 LOG = logging.getLogger(__name__)

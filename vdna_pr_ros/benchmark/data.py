@@ -4,7 +4,7 @@ Benchmark inputs: per-dataset calibration and cached per-frame features of frame
 Both come from the one traverse service (:mod:`vdna_pr_ros.pipeline.traverse`): caches live
 under ``cache_dir/<dataset>/`` with its key scheme, a calibration made on the map traverse
 when the dataset names no calibration file, and one
-:class:`~vdna_pr_ros.pipeline.features.TraverseFeatures` folder per traverse holding what the
+:class:`~vdna_pr_ros.features.frames.TraverseFeatures` folder per traverse holding what the
 table's methods need (the union of their declared needs), so the whole table costs one
 backbone pass per traverse, and a rerun none.
 """
@@ -21,8 +21,8 @@ from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.benchmark.spec import BenchSpec, DatasetSpec, MethodSpec
 from vdna_pr_ros.config import DescriptorConfig
 from vdna_pr_ros.errors import DatasetError, VdnaPrError
+from vdna_pr_ros.features.frames import FrameEncoder, TraverseFeatures
 from vdna_pr_ros.methods import build_method, method_class
-from vdna_pr_ros.pipeline.features import FrameEncoder, TraverseFeatures
 from vdna_pr_ros.pipeline.traverse import calibration_for, SourceSpec, traverse_features
 from vdna_pr_ros.vdna.calibration import Calibration
 

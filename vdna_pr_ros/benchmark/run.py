@@ -38,8 +38,8 @@ from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, r
                                              Side, window_frames, window_ids)
 from vdna_pr_ros.evaluation.report import write_results_json
 from vdna_pr_ros.evaluation.verified import source_pairs, verify_results
+from vdna_pr_ros.features.windows import TraverseWindows
 from vdna_pr_ros.methods import build_method, Method
-from vdna_pr_ros.pipeline.streaming import TraverseWindows
 from vdna_pr_ros.pipeline.traverse import windows_of
 
 LOG = logging.getLogger(__name__)

@@ -20,14 +20,14 @@ from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
 from vdna_pr_ros.evaluation.precision import recall_at_precision
 from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_record import (calibrated_ratio, CALIBRATED_SCORE,
+                                         stored_statistics)
 from vdna_pr_ros.maps.settings import merge_with_map
-from vdna_pr_ros.matching.map_record import (calibrated_ratio, CALIBRATED_SCORE,
-                                             stored_statistics)
 from vdna_pr_ros.methods import build_method, method_class, METHODS
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
                                            method_meta, require_window, scratch_dir,
                                            traverse_windows)

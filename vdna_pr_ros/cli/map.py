@@ -15,14 +15,14 @@ from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_
                                     config_from_args, required_source, run_main,
                                     verify_from_args)
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.maps.build import build_map, descriptor_config, map_calibration
 from vdna_pr_ros.maps.compact import fit_projection
+from vdna_pr_ros.maps.domain_stats import parse_normalisation
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_record import attach_statistics
 from vdna_pr_ros.maps.merge import merge_maps
-from vdna_pr_ros.matching.map_record import attach_statistics
-from vdna_pr_ros.matching.normalisation import parse_normalisation
 from vdna_pr_ros.methods import build_method
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, describe_traverse, load_backbone,
                                            require_window, scratch_dir)
 from vdna_pr_ros.verification import FeatureExtractor, intrinsics_from_config
@@ -81,7 +81,7 @@ def command(args: argparse.Namespace) -> int:
     seq_len = cfg.vdna.seq_len
     encoder = FrameEncoder(backbone, calib, method.local_layer, method.needs)
     # the window descriptors are spilled to the scratch folder and memory-mapped until the
-    # map is saved: a map build holds one chunk of them at a time (pipeline/spill.py)
+    # map is saved: a map build holds one chunk of them at a time (memory/spill.py)
     with scratch_dir(None) as scratch:
         windows = describe_traverse(spec, encoder, method, seq_len, cfg.backbone.batch_size,
                                     scratch, args.cache_dir, fit=True, spill=True)

@@ -9,8 +9,8 @@ import torch
 
 from vdna_pr_ros.cli.common import (add_config_options, add_source_options, config_from_args,
                                     required_source, run_main)
-from vdna_pr_ros.methods import iter_windows, window_frame_ids
-from vdna_pr_ros.pipeline.features import FrameEncoder
+from vdna_pr_ros.features.frames import FrameEncoder
+from vdna_pr_ros.features.windows import iter_windows, window_frame_ids
 from vdna_pr_ros.pipeline.traverse import (calibration_for, load_backbone, require_window,
                                            traverse_features)
 from vdna_pr_ros.vdna.distances import emd

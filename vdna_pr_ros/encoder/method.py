@@ -21,7 +21,8 @@ from vdna_pr_ros.encoder.checkpoint import EncoderCheckpoint
 from vdna_pr_ros.encoder.model import code_descriptor
 from vdna_pr_ros.encoder.shipped import load_shipped, SHIPPED_NAME
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
-from vdna_pr_ros.methods import Method, QuantileVdna, WindowBatch
+from vdna_pr_ros.features.windows import WindowBatch
+from vdna_pr_ros.methods import Method, QuantileVdna
 from vdna_pr_ros.vdna.histogram import normalise
 
 LOG = logging.getLogger(__name__)

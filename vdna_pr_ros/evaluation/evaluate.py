@@ -4,9 +4,9 @@ The one evaluation path: map and query windows -> ranking -> ground truth -> Rec
 ``vdna-pr-eval``, the benchmark and the tests all score through :func:`evaluate_method`
 (``vdna-pr-eval --map`` scores a map file with its pieces); the results follow the one schema of
 :mod:`vdna_pr_ros.evaluation.report` with :data:`~vdna_pr_ros.evaluation.RECALL_VALUES`.
-A traverse arrives either as streamed :class:`~vdna_pr_ros.pipeline.streaming.TraverseWindows`
+A traverse arrives either as streamed :class:`~vdna_pr_ros.features.windows.TraverseWindows`
 (descriptor methods) or as cached per-frame
-:class:`~vdna_pr_ros.pipeline.features.TraverseFeatures` (matchers such as exact EMD and
+:class:`~vdna_pr_ros.features.frames.TraverseFeatures` (matchers such as exact EMD and
 SeqSLAM, which rank whole traverses). :func:`rank_windows` is the single place where the map
 and the query descriptors meet, in stream order, before the exact search of
 :mod:`vdna_pr_ros.maps.search`.
@@ -35,10 +35,10 @@ from vdna_pr_ros.evaluation import (consecutive_windows, evaluate_ranking, Groun
                                     gt_from_vprbench_npy, make_results, plot_match_strip,
                                     plot_pr_curves, plot_recall_curves, RECALL_VALUES,
                                     window_ground_truth)
+from vdna_pr_ros.features.frames import TraverseFeatures
+from vdna_pr_ros.features.windows import TraverseWindows, window_frame_ids
 from vdna_pr_ros.maps.search import exact_knn
-from vdna_pr_ros.methods import Method, window_frame_ids
-from vdna_pr_ros.pipeline.features import TraverseFeatures
-from vdna_pr_ros.pipeline.streaming import TraverseWindows
+from vdna_pr_ros.methods import Method
 
 logger = logging.getLogger(__name__)
 #: One traverse as the evaluation sees it.

@@ -17,8 +17,8 @@ from vdna_pr_ros.config import MatchingConfig
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.precision import precision_summary
 from vdna_pr_ros.evaluation.recall import is_correct
-from vdna_pr_ros.matching.map_record import CALIBRATED_SCORE
-from vdna_pr_ros.matching.normalisation import DomainStats
+from vdna_pr_ros.maps.domain_stats import DomainStats
+from vdna_pr_ros.maps.map_record import CALIBRATED_SCORE
 from vdna_pr_ros.matching.stream import match_traverse, TraverseMatch
 
 

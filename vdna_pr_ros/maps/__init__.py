@@ -1,7 +1,8 @@
 """Map databases (descriptors + per-entry metadata) and their exact / approximate search."""
 
-from vdna_pr_ros.maps.map_db import (
-    EntryMeta, MAP_FORMAT_VERSION, MAP_KIND, MapDatabase, MapEntry, plain_config)
+from vdna_pr_ros.maps.entries import EntryMeta, MapEntry, plain_config
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_file import MAP_FORMAT_VERSION, MAP_KIND
 from vdna_pr_ros.maps.search import (
     as_descriptor_matrix, exact_knn, fit_pca, KINDS, PROJECTIONS, random_projection, SearchIndex,
     STORAGES)

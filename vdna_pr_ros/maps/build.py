@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -17,9 +18,8 @@ import torch
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import BackboneConfig, Config, DescriptorConfig
 from vdna_pr_ros.errors import ArtefactFormatError
+from vdna_pr_ros.features.windows import TraverseWindows
 from vdna_pr_ros.maps.map_db import MapDatabase
-from vdna_pr_ros.methods import Method
-from vdna_pr_ros.pipeline.streaming import TraverseWindows
 from vdna_pr_ros.vdna.calibration import Calibration
 
 logger = logging.getLogger(__name__)
@@ -29,8 +29,17 @@ COMPAT_KEYS = ('method', 'selection', 'quantiles', 'checkpoint_id', 'backbone_id
                'calibration_id', 'bins', 'seq_len', 'encoder_id')
 
 
-def descriptor_config(cfg: Config, backbone: Backbone, calib: Calibration, method: Method,
-                      seq_len: int) -> dict:
+class DescribedMethod(Protocol):
+    """What a map records of a descriptor method (a :class:`vdna_pr_ros.methods.Method`)."""
+
+    name: str
+
+    def describe(self) -> dict:
+        """Return what a map must record to be searchable with this method."""
+
+
+def descriptor_config(cfg: Config, backbone: Backbone, calib: Calibration,
+                      method: DescribedMethod, seq_len: int) -> dict:
     """Return the map's record of how its descriptors were made (compatibility, rebuild)."""
     desc = method.describe()
     return {
@@ -84,7 +93,7 @@ def map_calibration(db: MapDatabase) -> Calibration:
     return calib
 
 
-def build_map(windows: TraverseWindows, method: Method, config: dict, seq_len: int,
+def build_map(windows: TraverseWindows, method: DescribedMethod, config: dict, seq_len: int,
               every_n: int = 1, notes: str = '', robot: str = '',
               session: str = '') -> MapDatabase:
     """

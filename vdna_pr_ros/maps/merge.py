@@ -17,7 +17,8 @@ import numpy as np
 
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.build import compat_subset
-from vdna_pr_ros.maps.map_db import LABELS, MapDatabase
+from vdna_pr_ros.maps.entries import LABELS
+from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.maps.store import MapStore
 
 #: Entries copied into a store per request.

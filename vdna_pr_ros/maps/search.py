@@ -55,7 +55,7 @@ import numpy as np
 
 from vdna_pr_ros.errors import (
     ActivationError, ConfigError, DatasetError, IncompatibleArtefactError)
-from vdna_pr_ros.pipeline.spill import row_chunks
+from vdna_pr_ros.memory.spill import row_chunks
 
 LOG = logging.getLogger(__name__)
 

@@ -17,9 +17,10 @@ import numpy as np
 
 from vdna_pr_ros.config import MatchingConfig
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.maps.domain_stats import DomainStats, parse_normalisation
+from vdna_pr_ros.maps.map_record import DEFAULT_RATIO
 from vdna_pr_ros.matching.acceptance import Acceptor, Decision
-from vdna_pr_ros.matching.normalisation import (DomainStats, parse_normalisation,
-                                                QueryNormaliser)
+from vdna_pr_ros.matching.normalisation import QueryNormaliser
 from vdna_pr_ros.matching.sequence import SequenceMatcher, SequenceResult, speed_ratios
 
 #: ``search(normalised query (1, k), n) -> (distances (1, n), entries (1, n))``.
@@ -58,7 +59,6 @@ def map_statistics(cfg: MatchingConfig, map_desc: np.ndarray,
 
 def effective_ratio(cfg: MatchingConfig, calibrated: float | None) -> float:
     """Return ``matching.accept_ratio``; -1 means the map's calibrated value (or default)."""
-    from vdna_pr_ros.matching.map_record import DEFAULT_RATIO
     if cfg.accept_ratio != -1.0:
         return float(cfg.accept_ratio)
     return float(calibrated) if calibrated is not None else DEFAULT_RATIO

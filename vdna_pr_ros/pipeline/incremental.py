@@ -18,8 +18,8 @@ import logging
 import numpy as np
 import torch
 
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.methods import Method, QuantileVdna
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.streaming import check_descriptor, StageTimer, StreamingDescriber
 from vdna_pr_ros.vdna.incremental import (available, FrameBins, IncrementalQuantiles,
                                           IndexBinner)

@@ -26,14 +26,14 @@ import numpy as np
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
+from vdna_pr_ros.maps.domain_stats import DomainStats
+from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
-from vdna_pr_ros.matching.map_record import calibrated_ratio, stored_statistics
-from vdna_pr_ros.matching.normalisation import DomainStats
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
 from vdna_pr_ros.methods import build_method, Method
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.incremental import make_describer
 from vdna_pr_ros.pipeline.live_map import LiveMap
 from vdna_pr_ros.pipeline.live_store import StoreLink

@@ -19,7 +19,9 @@ import uuid
 import numpy as np
 
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, OutputError
-from vdna_pr_ros.maps.map_db import EntryMeta, MapDatabase, stored_map_id
+from vdna_pr_ros.maps.entries import EntryMeta
+from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_file import stored_map_id
 from vdna_pr_ros.maps.search import SearchIndex
 
 LOG = logging.getLogger(__name__)

@@ -7,7 +7,7 @@ folders, and there is one cache key scheme (:func:`cache_folder`) and one "load 
 or calibrate" path (:func:`calibration_for`).
 
 :func:`traverse_windows` streams a source through the encoder and the streaming window
-(:func:`~vdna_pr_ros.pipeline.streaming.describe_stream`): memory does not grow with the
+(:func:`~vdna_pr_ros.features.windows.describe_stream`): memory does not grow with the
 traverse. :func:`traverse_features` writes the per-frame features a method needs to an
 on-disk cache as they come and returns them memory-mapped; it serves what needs a whole
 traverse at once (exact EMD, VLAD's k-means, training, the benchmark's shared pass).
@@ -30,11 +30,11 @@ from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError
+from vdna_pr_ros.features.frames import (batched, encode_frames, FeatureWriter, FrameEncoder,
+                                         TraverseFeatures)
+from vdna_pr_ros.features.windows import describe_stream, TraverseWindows
 from vdna_pr_ros.io.sources import FrameSource, open_source
 from vdna_pr_ros.methods import Method
-from vdna_pr_ros.pipeline.features import (batched, encode_frames, FeatureWriter, FrameEncoder,
-                                           TraverseFeatures)
-from vdna_pr_ros.pipeline.streaming import describe_stream, TraverseWindows
 from vdna_pr_ros.vdna.calibration import calibrate, Calibration
 
 logger = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ from typing import Sequence
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config, VdnaConfig
 from vdna_pr_ros.errors import DatasetError
-from vdna_pr_ros.pipeline.features import FrameEncoder, TraverseFeatures
+from vdna_pr_ros.features.frames import FrameEncoder, TraverseFeatures
 from vdna_pr_ros.pipeline.traverse import calibration_for, SourceSpec, traverse_features
 from vdna_pr_ros.vdna.calibration import Calibration
 

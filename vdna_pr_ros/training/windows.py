@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from vdna_pr_ros.errors import DatasetError
-from vdna_pr_ros.pipeline.features import TraverseFeatures
+from vdna_pr_ros.features.frames import TraverseFeatures
 
 #: Windows summed at once by the bulk readers; bounds memory to chunk x L x neurons x bins.
 BULK_CHUNK = 32

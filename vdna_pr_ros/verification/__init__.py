@@ -3,17 +3,17 @@ Geometric verification of place-recognition candidates with local features (no R
 
 :mod:`.features` extracts ORB/SIFT keypoints, :mod:`.matching` matches descriptors (ratio
 test, cross-check), :mod:`.geometry` fits the fundamental or essential matrix with RANSAC and
-recovers the relative pose, :mod:`.store` keeps every map entry's features in the map file,
+recovers the relative pose (every map entry's features live in the map file:
+:mod:`vdna_pr_ros.maps.local_features`),
 :mod:`.window` pairs the frames a candidate claims (its window and its sequence's path),
 :mod:`.verifier` verifies the top candidates of a query within a time budget.
 """
 
-from vdna_pr_ros.verification.features import (
-    FeatureExtractor, KINDS, LocalFeatures)
+from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.features import FeatureExtractor, KINDS
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, STATUSES, VERIFIED, verify_pair)
-from vdna_pr_ros.verification.store import LocalFeatureStore
 from vdna_pr_ros.verification.verifier import (
     intrinsics_from_config, PairMemo, rerank, status_counts, Verifier)
 from vdna_pr_ros.verification.window import (
@@ -22,7 +22,7 @@ from vdna_pr_ros.verification.window import (
 
 __all__ = [
     'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics',
-    'intrinsics_from_config', 'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames',
+    'intrinsics_from_config', 'KINDS', 'LocalFeatures', 'map_claim_frames',
     'MapFrames', 'MapPairs', 'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult',
     'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED',
     'status_counts', 'STATUSES', 'verify_pair', 'VERIFIED', 'Verifier',

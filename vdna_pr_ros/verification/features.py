@@ -11,37 +11,14 @@ Descriptors are uint8 for both kinds: ORB's are binary (Hamming), SIFT's are int
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.maps.local_features import empty_features, LocalFeatures
 
 #: Feature kind -> (descriptor bytes, norm used to compare descriptors).
 KINDS = {'orb': (32, 'hamming'), 'sift': (128, 'l2')}
-
-
-@dataclass(frozen=True)
-class LocalFeatures:
-    """Keypoints and descriptors of one image."""
-
-    #: (n, 2) float32 keypoint positions in pixels of the detection image.
-    keypoints: np.ndarray
-    #: (n, bytes) uint8 descriptors.
-    descriptors: np.ndarray
-    #: Detection-image pixels per source-image pixel (<= 1).
-    scale: float
-    #: Source image (width, height) in pixels.
-    size: tuple[int, int]
-
-    def __len__(self) -> int:
-        """Return the number of keypoints."""
-        return int(self.keypoints.shape[0])
-
-    def source_points(self, index: np.ndarray) -> np.ndarray:
-        """Return keypoints ``index`` in pixels of the source image (float64)."""
-        return self.keypoints[index].astype(np.float64) / self.scale
 
 
 def check_kind(kind: str) -> str:
@@ -99,9 +76,3 @@ class FeatureExtractor:
         if desc.dtype != np.uint8:  # SIFT: integer values in float32
             desc = np.clip(np.rint(desc), 0, 255).astype(np.uint8)
         return LocalFeatures(points, np.ascontiguousarray(desc), scale, (width, height))
-
-
-def empty_features(n_bytes: int, scale: float, size: tuple[int, int]) -> LocalFeatures:
-    """Features of an image without any keypoint."""
-    return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, n_bytes), np.uint8),
-                         float(scale), (int(size[0]), int(size[1])))

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from vdna_pr_ros.verification.features import LocalFeatures
+from vdna_pr_ros.maps.local_features import LocalFeatures
 from vdna_pr_ros.verification.matching import match
 
 #: Verification outcomes of one candidate.

@@ -14,7 +14,8 @@ from typing import Iterable
 import numpy as np
 from tqdm import tqdm
 
-from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
+from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.features import FeatureExtractor
 
 logger = logging.getLogger(__name__)
 

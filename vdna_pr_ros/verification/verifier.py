@@ -20,7 +20,8 @@ import threading
 import time
 from typing import Callable, Sequence
 
-from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
+from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.features import FeatureExtractor
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, VERIFIED, verify_pair)

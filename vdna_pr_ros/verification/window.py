@@ -29,7 +29,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from vdna_pr_ros.verification.features import FeatureExtractor, LocalFeatures
+from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.features import FeatureExtractor
 
 #: (map entry or None, its stored features or None), newest frame first.
 MapPairs = Sequence[tuple[int | None, LocalFeatures | None]]

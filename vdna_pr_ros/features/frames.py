@@ -6,7 +6,7 @@ what a method needs (:data:`~vdna_pr_ros.methods.NEEDS`): per-neuron histogram c
 VDNA building block), per-neuron mean activations (global average pooling), the local features
 of one layer (VLAD) and small RGB thumbnails (SeqSLAM, plots). :func:`encode_frames` turns a
 frame source into a stream of :class:`FrameBatch` es; the streaming window
-(:mod:`vdna_pr_ros.pipeline.streaming`) consumes it without ever holding a whole traverse.
+(:mod:`vdna_pr_ros.features.windows`) consumes it without ever holding a whole traverse.
 
 Where a whole traverse is needed at once (exact EMD, VLAD's k-means, training, the benchmark's
 shared pass), :class:`FeatureWriter` appends the batches to a cache folder as they come:

@@ -1,10 +1,10 @@
-"""What the matching stage keeps in a map file: entry statistics and calibrated thresholds."""
+"""What a map keeps for the matching stage: entry statistics and calibrated thresholds."""
 
 from __future__ import annotations
 
 from vdna_pr_ros.errors import ArtefactFormatError
+from vdna_pr_ros.maps.domain_stats import DomainStats
 from vdna_pr_ros.maps.map_db import MapDatabase
-from vdna_pr_ros.matching.normalisation import DomainStats
 
 #: The score whose threshold ``vdna-pr-eval --target-precision`` calibrates.
 CALIBRATED_SCORE = 'ratio'

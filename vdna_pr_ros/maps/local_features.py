@@ -1,5 +1,5 @@
 """
-Local features of every map entry, stored compactly in the map file.
+Local features of one image (:class:`LocalFeatures`) and of every map entry, in the map file.
 
 Packed arrays (the map file's ``lf_*`` tensors): ``lf_offsets`` int64 (n + 1,), entry ``i``
 owning rows ``offsets[i]:offsets[i + 1]`` of ``lf_keypoints`` float32 (total, 2, detection
@@ -7,21 +7,51 @@ pixels) and ``lf_descriptors`` uint8 (total, bytes); ``lf_scales`` float32 (n,) 
 ``lf_sizes`` int32 (n, 2) (source width, height; ``0 0`` = no features were extracted for the
 entry: verification then reports "not available"; a size with no keypoints = the image was
 too small or featureless: "not verifiable"). The map's ``meta['local_features']`` records the
-extractor (:meth:`FeatureExtractor.describe`) and the optional camera intrinsics of the map
-images. Entries added later (online) live in a dict until the next save packs them.
+extractor (:meth:`vdna_pr_ros.verification.features.FeatureExtractor.describe`) and the
+optional camera intrinsics of the map images. Entries added later (online) live in a dict
+until the next save packs them.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from vdna_pr_ros.errors import IncompatibleArtefactError
-from vdna_pr_ros.verification.features import empty_features, LocalFeatures
 
 #: Version of the ``lf_*`` layout inside a map file.
 STORE_VERSION = 1
 TENSORS = ('lf_offsets', 'lf_keypoints', 'lf_descriptors', 'lf_scales', 'lf_sizes')
+
+
+@dataclass(frozen=True)
+class LocalFeatures:
+    """Keypoints and descriptors of one image."""
+
+    #: (n, 2) float32 keypoint positions in pixels of the detection image.
+    keypoints: np.ndarray
+    #: (n, bytes) uint8 descriptors.
+    descriptors: np.ndarray
+    #: Detection-image pixels per source-image pixel (<= 1).
+    scale: float
+    #: Source image (width, height) in pixels.
+    size: tuple[int, int]
+
+    def __len__(self) -> int:
+        """Return the number of keypoints."""
+        return int(self.keypoints.shape[0])
+
+    def source_points(self, index: np.ndarray) -> np.ndarray:
+        """Return keypoints ``index`` in pixels of the source image (float64)."""
+        return self.keypoints[index].astype(np.float64) / self.scale
+
+
+def empty_features(n_bytes: int, scale: float, size: tuple[int, int]) -> LocalFeatures:
+    """Features of an image without any keypoint."""
+    return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, n_bytes), np.uint8),
+                         float(scale), (int(size[0]), int(size[1])))
 
 
 class LocalFeatureStore:
