@@ -1,1 +1,1 @@
-"""The ROS-free pipeline: per-frame features, traverses, streaming windows, the live pipeline."""
+"""The ROS-free pipeline: traverses of the tools, the live describer and the live pipeline."""
