@@ -23,9 +23,9 @@ from vdna_pr_ros.evaluation.operating import recall_at_precision
 from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_record import (calibrated_ratio, CALIBRATED_SCORE,
+                                         stored_statistics)
 from vdna_pr_ros.maps.settings import merge_with_map
-from vdna_pr_ros.matching.map_record import (calibrated_ratio, CALIBRATED_SCORE,
-                                             stored_statistics)
 from vdna_pr_ros.methods import METHODS
 from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import (describe_traverse, require_window, scratch_dir,

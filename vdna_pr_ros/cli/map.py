@@ -16,10 +16,10 @@ from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_
                                     verify_from_args)
 from vdna_pr_ros.maps.build import build_map
 from vdna_pr_ros.maps.compact import fit_projection
+from vdna_pr_ros.maps.domain_stats import parse_normalisation
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.map_record import attach_statistics
 from vdna_pr_ros.maps.merge import merge_maps
-from vdna_pr_ros.matching.map_record import attach_statistics
-from vdna_pr_ros.matching.normalisation import parse_normalisation
 from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import describe_traverse, require_window, scratch_dir
 from vdna_pr_ros.verification import FeatureExtractor, intrinsics_from_config
@@ -70,7 +70,7 @@ def command(args: argparse.Namespace) -> int:
     method, encoder = parts.method, parts.encoder
     seq_len = cfg.vdna.seq_len
     # the window descriptors are spilled to the scratch folder and memory-mapped until the
-    # map is saved: a map build holds one chunk of them at a time (pipeline/spill.py)
+    # map is saved: a map build holds one chunk of them at a time (memory/spill.py)
     with scratch_dir(None) as scratch:
         windows = describe_traverse(spec, encoder, method, seq_len, cfg.backbone.batch_size,
                                     scratch, args.cache_dir, fit=True, spill=True)

@@ -23,10 +23,10 @@ from typing import Iterable
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.features.frames import FrameEncoder
 from vdna_pr_ros.maps.build import compat_subset, descriptor_config, map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.methods import build_method, Method, method_class
-from vdna_pr_ros.pipeline.features import FrameEncoder
 from vdna_pr_ros.pipeline.traverse import (calibration_for, load_backbone, method_meta,
                                            SourceSpec)
 from vdna_pr_ros.vdna.calibration import Calibration

@@ -29,11 +29,11 @@ import numpy as np
 from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.maps.build import compat_subset
+from vdna_pr_ros.maps.domain_stats import DomainStats
+from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
 from vdna_pr_ros.matching.decision import decide
-from vdna_pr_ros.matching.map_record import calibrated_ratio, stored_statistics
-from vdna_pr_ros.matching.normalisation import DomainStats
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
 from vdna_pr_ros.pipeline.assembly import assemble, backbone_threads
 from vdna_pr_ros.pipeline.incremental import make_describer
