@@ -71,7 +71,7 @@ class LiveRunner:
 
     @property
     def cfg(self) -> Config:
-        """Configuration of the pipeline (the map's settings adopted)."""
+        """Return the pipeline's configuration (the map's settings adopted)."""
         return self.pipeline.cfg
 
     def start(self) -> None:
