@@ -349,6 +349,40 @@ class VerifyConfig:
     cy: float = 0.0
     #: Node: sensor_msgs/CameraInfo topic giving the intrinsics (empty: use fx, fy, cx, cy).
     camera_info_topic: str = ''
+    #: Local features: contrast-normalise the grey image with CLAHE before detection (helps
+    #: at night and in flat light; off keeps today's features).
+    clahe: bool = False
+    #: CLAHE clip limit (OpenCV's clipLimit; higher = stronger contrast boost).
+    clahe_clip: float = 2.0
+    #: CLAHE tiles per image side.
+    clahe_tiles: int = 8
+    #: Local features: images whose shorter side is below this (pixels) are upsampled to it
+    #: before detection (0: never; min_side still decides what is verifiable, so set it no
+    #: higher than this to verify small frames).
+    upsample_to: int = 0
+    #: Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared with
+    #: L2 like SIFT's). Only with features: sift.
+    rootsift: bool = False
+    #: Dense verification (verification.dense): Lowe ratio on the backbone-grid descriptors.
+    dense_ratio: float = 0.9
+    #: Dense: the ratio test's second best lies farther than this many grid cells from the best.
+    dense_ratio_radius: int = 2
+    #: Dense: refine coarse matches on the finer layer when frames carry one.
+    dense_refine: bool = True
+    #: Dense: RANSAC model, fundamental or homography.
+    dense_model: str = 'fundamental'
+    #: Dense: inlier threshold in pixels of the original image (0: dense_ransac_cells x the
+    #: side of the finest grid cell in that image).
+    dense_ransac_px: float = 0.0
+    #: Dense: inlier threshold in grid cells when dense_ransac_px is 0.
+    dense_ransac_cells: float = 0.5
+    #: Dense: a pair is verified with at least this many RANSAC inliers.
+    dense_min_inliers: int = 12
+    #: Dense: and when its inliers occupy at least this fraction of a dense_spread_grid x
+    #: dense_spread_grid partition of both images.
+    dense_min_spread: float = 0.25
+    #: Dense: side of the spread partition, in cells.
+    dense_spread_grid: int = 4
 
 
 @dataclass
