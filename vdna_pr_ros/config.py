@@ -369,15 +369,17 @@ class VerifyConfig:
     dense_ratio_radius: int = 2
     #: Dense: refine coarse matches on the finer layer when frames carry one.
     dense_refine: bool = True
-    #: Dense: RANSAC model, fundamental or homography.
+    #: Dense: RANSAC model, fundamental or homography (fundamental: chosen on Nordland;
+    #: Corridor prefers homography).
     dense_model: str = 'fundamental'
     #: Dense: inlier threshold in pixels of the original image (0: dense_ransac_cells x the
     #: side of the finest grid cell in that image).
     dense_ransac_px: float = 0.0
     #: Dense: inlier threshold in grid cells when dense_ransac_px is 0.
     dense_ransac_cells: float = 0.5
-    #: Dense: a pair is verified with at least this many RANSAC inliers.
-    dense_min_inliers: int = 12
+    #: Dense: a pair is verified with at least this many RANSAC inliers (83: chosen on Nordland
+    #: training pairs; scenes differ, so calibrate per map: Corridor needs about 140).
+    dense_min_inliers: int = 83
     #: Dense: and when its inliers occupy at least this fraction of a dense_spread_grid x
     #: dense_spread_grid partition of both images.
     dense_min_spread: float = 0.25

@@ -5,9 +5,13 @@ Geometric verification of place-recognition candidates with local features (no R
 test, cross-check), :mod:`.geometry` fits the fundamental or essential matrix with RANSAC and
 recovers the relative pose, :mod:`.store` keeps every map entry's features in the map file,
 :mod:`.window` pairs the frames a candidate claims (its window and its sequence's path),
-:mod:`.verifier` verifies the top candidates of a query within a time budget.
+:mod:`.verifier` verifies the top candidates of a query within a time budget;
+:mod:`.dense` verifies a pair on the backbone's own activation maps instead (night, tiny frames).
 """
 
+from vdna_pr_ros.verification.dense import (
+    calibrate_min_inliers, dense_evidence, dense_features, dense_features_batch, DenseEvidence,
+    DenseFeatures, DenseParams, verify_dense)
 from vdna_pr_ros.verification.features import (
     FeatureExtractor, KINDS, LocalFeatures)
 from vdna_pr_ros.verification.geometry import (
@@ -21,9 +25,11 @@ from vdna_pr_ros.verification.window import (
     query_claim_frames, QueryFrames)
 
 __all__ = [
-    'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics',
-    'intrinsics_from_config', 'KINDS', 'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames',
-    'MapFrames', 'MapPairs', 'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult',
-    'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED',
-    'status_counts', 'STATUSES', 'verify_pair', 'VERIFIED', 'Verifier',
+    'calibrate_min_inliers', 'claimed_frames', 'dense_evidence', 'dense_features',
+    'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'FeatureCache',
+    'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',
+    'LocalFeatures', 'LocalFeatureStore', 'map_claim_frames', 'MapFrames', 'MapPairs',
+    'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult', 'path_frames',
+    'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts',
+    'STATUSES', 'VERIFIED', 'Verifier', 'verify_dense', 'verify_pair',
 ]

@@ -87,10 +87,11 @@ class DenseParams:
     mutual: bool = True
     #: The ratio test's second best is the best cell farther than this many cells from the
     #: best (0: the plain second best).
-    ratio_radius: int = 1
+    ratio_radius: int = 2
     #: Refine on the finer layer when both frames carry one.
     refine: bool = True
-    #: RANSAC model: fundamental or homography.
+    #: RANSAC model: fundamental or homography. Fundamental: more true pairs above the far
+    #: pairs on Nordland (about 8 in 10 against 5 to 6); Corridor prefers a homography.
     model: str = 'fundamental'
     #: Inlier threshold in original-image pixels (0: ``ransac_cells`` x the grid cell side).
     ransac_px: float = 0.0
@@ -100,8 +101,13 @@ class DenseParams:
     ransac_iters: int = 2000
     #: RANSAC confidence.
     confidence: float = 0.999
-    #: Verified with at least this many inliers.
-    min_inliers: int = 12
+    #: Verified with at least this many inliers. Chosen on Nordland training frames (winter vs
+    #: summer, 800 pairs of places >= 2 minutes apart, fundamental matrix): above the 99.5th
+    #: percentile of their inliers (82; the few above it are pairs the stopped train or look-
+    #: alike stretches make alike). Inlier counts depend on the scene: Corridor's far pairs
+    #: reach 183 (fundamental) and 139 (homography), so a map should store its own threshold,
+    #: calibrated as :func:`calibrate_min_inliers` does.
+    min_inliers: int = 83
     #: Verified when the inliers also occupy at least this fraction of the spread grid's cells
     #: in both images.
     min_spread: float = 0.25
@@ -126,8 +132,9 @@ class DenseParams:
     @classmethod
     def from_config(cls, cfg) -> 'DenseParams':
         """Build from a :class:`~vdna_pr_ros.config.VerifyConfig`'s ``dense_*`` fields."""
-        return cls(cfg.dense_ratio, cfg.mutual, cfg.dense_ratio_radius, cfg.dense_refine, cfg.dense_model,
-                   cfg.dense_ransac_px, cfg.dense_ransac_cells, cfg.ransac_iters, 0.999,
+        return cls(cfg.dense_ratio, cfg.mutual, cfg.dense_ratio_radius, cfg.dense_refine,
+                   cfg.dense_model, cfg.dense_ransac_px, cfg.dense_ransac_cells,
+                   cfg.ransac_iters, 0.999,
                    cfg.dense_min_inliers, cfg.dense_min_spread, cfg.dense_spread_grid)
 
 
@@ -220,6 +227,23 @@ def dense_features(activation: np.ndarray, size: tuple[int, int],
         fine_unit = _unit_cells(fine, center)[0].reshape(fine.shape[1], fine.shape[2], -1)
     return DenseFeatures(unit[cells], points.astype(np.float32), cells.astype(np.int64),
                          (int(h), int(w)), (width, height), fine_unit)
+
+
+def dense_features_batch(coarse, sizes, fine=None, center: bool = True,
+                         ) -> list[DenseFeatures]:
+    """
+    Dense features of a batch from the layers as ``Backbone.forward`` returns them.
+
+    ``coarse`` (and optionally ``fine``): (B, C, P) tensors or arrays of square grids;
+    ``sizes``: each frame's original (width, height).
+    """
+    maps = grid_maps(np.asarray(coarse))
+    fines = None if fine is None else grid_maps(np.asarray(fine))
+    if len(sizes) != len(maps) or (fines is not None and len(fines) != len(maps)):
+        raise ValueError(f'{len(maps)} maps, {len(sizes)} sizes'
+                         + ('' if fines is None else f', {len(fines)} fine maps'))
+    return [dense_features(maps[b], sizes[b], None if fines is None else fines[b], center)
+            for b in range(len(maps))]
 
 
 def mutual_matches(query: np.ndarray, cand: np.ndarray, ratio: float = 0.9,
@@ -355,7 +379,9 @@ def dense_evidence(query: DenseFeatures, cand: DenseFeatures,
         pq, pc = query.points[qi].astype(np.float64), cand.points[ci].astype(np.float64)
     cw, ch = query.cell_size(fine=refined)
     threshold = params.ransac_px or params.ransac_cells * 0.5 * (cw + ch)
-    if len(pq) < max(least, params.min_inliers):
+    # RANSAC runs even when there are fewer matches than min_inliers: the inlier count is
+    # the evidence a calibration (calibrate_min_inliers) needs.
+    if len(pq) < least:
         return done(REJECTED, matches=len(pq), coarse_matches=coarse, threshold_px=threshold,
                     refined=refined)
     pq, pc = np.ascontiguousarray(pq, np.float64), np.ascontiguousarray(pc, np.float64)
@@ -377,3 +403,18 @@ def verify_dense(query: DenseFeatures, cand: DenseFeatures,
                  params: DenseParams = DenseParams()) -> PairResult:
     """Verify one pair on dense features; return the same PairResult the ORB path returns."""
     return dense_evidence(query, cand, params).result()
+
+
+def calibrate_min_inliers(far_inliers, margin: int = 1) -> int:
+    """
+    Return the fewest inliers that no pair of ``far_inliers`` reaches.
+
+    ``far_inliers``: inlier counts of pairs known to show different places (e.g. >= 10 frames
+    apart on a calibration pair). ``margin`` is added to their maximum: 1 is the smallest
+    threshold with no false pair in the sample; a larger margin buys precision on places the
+    sample does not hold.
+    """
+    far = np.asarray(list(far_inliers), np.int64)
+    if far.size == 0:
+        raise ValueError('calibrate_min_inliers needs the inliers of at least one far pair')
+    return int(far.max()) + max(1, int(margin))

@@ -154,7 +154,7 @@ class FeatureExtractor:
 
 def root_sift(desc: np.ndarray) -> np.ndarray:
     """
-    RootSIFT of (n, 128) SIFT descriptors, as uint8.
+    Return the RootSIFT form of (n, 128) SIFT descriptors, as uint8.
 
     L1-normalise and take the square root (unit L2 rows), then scale to 0..255: a unit row's
     entries are at most 1, so 255 keeps the quantisation error near SIFT's own.
