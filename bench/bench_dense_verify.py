@@ -168,6 +168,13 @@ def main() -> int:
             f'{np.median(make_ms):.2f} ms per frame (median over batches of 16). '
             f'{args.pairs} true and {args.pairs} far pairs per dataset, seed {args.seed}; '
             f'far = at least {FAR} frames apart.\n\n'
+            'Thresholds: the dense default (fundamental matrix, 83 inliers) was chosen on '
+            'Nordland training frames (winter vs summer, up to images-19040: above the 99.5th '
+            'percentile of 800 pairs >= 2 minutes apart); the homography row (140) on '
+            'Corridor (above the most inliers of 800 of its pairs >= 10 frames apart), so its '
+            'Corridor row is in-sample. Nothing was tuned on Gardens Point; the parameters of '
+            'the low-light transform were set by looking at its output. Inlier threshold: '
+            'half a 28x28 cell in pixels of the query image. One BLAS thread.\n\n'
             'Command: `python bench/bench_dense_verify.py --out bench/results/dense_verify.md`\n')
     print(table + '\n' + cost)
     if args.out:

@@ -156,7 +156,7 @@ def test_a_frame_against_itself_verifies_and_shuffled_cells_do_not():
     act = rng.random((32, 14, 14)).astype(np.float32)
     fine = rng.random((16, 28, 28)).astype(np.float32)
     a = dense_features(act, (320, 240), fine)
-    params = DenseParams(min_inliers=50)
+    params = DenseParams()
     same = dense_evidence(a, a, params)
     assert same.status == VERIFIED and same.inliers == same.matches and same.spread == 1.0
     perm = rng.permutation(14 * 14)
@@ -175,9 +175,11 @@ def test_spread_check_rejects_matches_clustered_in_one_part_of_the_image():
     other = rng.random((32, 14, 14)).astype(np.float32)
     other[:, :3, :3] = act[:, :3, :3]
     a, b = dense_features(act, (140, 140)), dense_features(other, (140, 140))
-    loose = dense_evidence(a, b, DenseParams(min_inliers=8, min_spread=0.0))
+    # a homography: on random cells a fundamental matrix also fits a few chance matches
+    loose = dense_evidence(a, b, DenseParams(model='homography', min_inliers=8, min_spread=0))
     assert loose.status == VERIFIED and loose.inliers >= 8
-    strict = dense_evidence(a, b, DenseParams(min_inliers=8, min_spread=0.25))
+    strict = dense_evidence(a, b, DenseParams(model='homography', min_inliers=8,
+                                              min_spread=0.25))
     assert strict.status == REJECTED and strict.spread < 0.25
     assert spread(np.array([[1.0, 1.0], [139.0, 139.0]]), (140, 140), 4) == 2 / 16
 
