@@ -86,7 +86,8 @@ class DenseParams:
     #: Keep only mutual nearest neighbours.
     mutual: bool = True
     #: The ratio test's second best is the best cell farther than this many cells from the
-    #: best (0: the plain second best).
+    #: best (0: the plain second best). 2 separated true from far pairs better than 1 on
+    #: Corridor and Nordland.
     ratio_radius: int = 2
     #: Refine on the finer layer when both frames carry one.
     refine: bool = True
@@ -103,10 +104,10 @@ class DenseParams:
     confidence: float = 0.999
     #: Verified with at least this many inliers. Chosen on Nordland training frames (winter vs
     #: summer, 800 pairs of places >= 2 minutes apart, fundamental matrix): above the 99.5th
-    #: percentile of their inliers (82; the few above it are pairs the stopped train or look-
-    #: alike stretches make alike). Inlier counts depend on the scene: Corridor's far pairs
-    #: reach 183 (fundamental) and 139 (homography), so a map should store its own threshold,
-    #: calibrated as :func:`calibrate_min_inliers` does.
+    #: percentile of their inliers (82; 4 of the 800 reach up to 175 and were not inspected:
+    #: stopped trains and look-alike stretches are candidates). Inlier counts depend on the
+    #: scene: Corridor's far pairs reach 183 (fundamental) and 139 (homography), so a map
+    #: should store its own threshold, calibrated as :func:`calibrate_min_inliers` does.
     min_inliers: int = 83
     #: Verified when the inliers also occupy at least this fraction of the spread grid's cells
     #: in both images.
