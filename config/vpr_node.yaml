@@ -223,3 +223,42 @@
       # Node: sensor_msgs/CameraInfo topic giving the intrinsics (empty: use fx, fy, cx,
       # cy). [ro]
       camera_info_topic: ''
+      # Local features: contrast-normalise the grey image with CLAHE before detection (helps
+      # at night and in flat light; off keeps today's features). [ro]
+      clahe: false
+      # CLAHE clip limit (OpenCV's clipLimit; higher = stronger contrast boost). [ro]
+      clahe_clip: 2.0
+      # CLAHE tiles per image side. [ro]
+      clahe_tiles: 8
+      # Local features: images whose shorter side is below this (pixels) are upsampled to it
+      # before detection (0: never; min_side still decides what is verifiable, so set it no
+      # higher than this to verify small frames). [ro]
+      upsample_to: 0
+      # Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared
+      # with L2 like SIFT's). Only with features: sift. [ro]
+      rootsift: false
+      # Dense verification (verification.dense): Lowe ratio on the backbone-grid
+      # descriptors. [ro]
+      dense_ratio: 0.9
+      # Dense: the ratio test's second best lies farther than this many grid cells from the
+      # best. [ro]
+      dense_ratio_radius: 2
+      # Dense: refine coarse matches on the finer layer when frames carry one. [ro]
+      dense_refine: true
+      # Dense: RANSAC model, fundamental or homography (fundamental: chosen on Nordland;
+      # Corridor prefers homography). [ro]
+      dense_model: 'fundamental'
+      # Dense: inlier threshold in pixels of the original image (0: dense_ransac_cells x the
+      # side of the finest grid cell in that image). [ro]
+      dense_ransac_px: 0.0
+      # Dense: inlier threshold in grid cells when dense_ransac_px is 0. [ro]
+      dense_ransac_cells: 0.5
+      # Dense: a pair is verified with at least this many RANSAC inliers (83: chosen on
+      # Nordland training pairs; scenes differ, so calibrate per map: Corridor needs about
+      # 140). [ro]
+      dense_min_inliers: 83
+      # Dense: and when its inliers occupy at least this fraction of a dense_spread_grid x
+      # dense_spread_grid partition of both images. [ro]
+      dense_min_spread: 0.25
+      # Dense: side of the spread partition, in cells. [ro]
+      dense_spread_grid: 4

@@ -34,7 +34,7 @@ class LocalFeatures:
     keypoints: np.ndarray
     #: (n, bytes) uint8 descriptors.
     descriptors: np.ndarray
-    #: Detection-image pixels per source-image pixel (<= 1).
+    #: Detection-image pixels per source-image pixel (< 1 shrunk, > 1 upsampled).
     scale: float
     #: Source image (width, height) in pixels.
     size: tuple[int, int]

@@ -6,10 +6,14 @@ test, cross-check), :mod:`.geometry` fits the fundamental or essential matrix wi
 recovers the relative pose (every map entry's features live in the map file:
 :mod:`vdna_pr_ros.maps.local_features`),
 :mod:`.window` pairs the frames a candidate claims (its window and its sequence's path),
-:mod:`.verifier` verifies the top candidates of a query within a time budget.
+:mod:`.verifier` verifies the top candidates of a query within a time budget;
+:mod:`.dense` verifies a pair on the backbone's own activation maps instead (night, tiny frames).
 """
 
 from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.dense import (
+    calibrate_min_inliers, dense_evidence, dense_features, dense_features_batch, DenseEvidence,
+    DenseFeatures, DenseParams, verify_dense)
 from vdna_pr_ros.verification.features import FeatureExtractor, KINDS
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
@@ -21,9 +25,11 @@ from vdna_pr_ros.verification.window import (
     query_claim_frames, QueryFrames)
 
 __all__ = [
-    'claimed_frames', 'FeatureCache', 'FeatureExtractor', 'GeometryParams', 'Intrinsics',
-    'intrinsics_from_config', 'KINDS', 'LocalFeatures', 'map_claim_frames',
-    'MapFrames', 'MapPairs', 'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult',
-    'path_frames', 'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED',
-    'status_counts', 'STATUSES', 'verify_pair', 'VERIFIED', 'Verifier',
+    'calibrate_min_inliers', 'claimed_frames', 'dense_evidence', 'dense_features',
+    'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'FeatureCache',
+    'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',
+    'LocalFeatures', 'map_claim_frames', 'MapFrames', 'MapPairs',
+    'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult', 'path_frames',
+    'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts',
+    'STATUSES', 'VERIFIED', 'Verifier', 'verify_dense', 'verify_pair',
 ]
