@@ -88,7 +88,7 @@ class VerifyStage:
             pairs = self.pipeline.verification.pairs(result, self.pipeline.cfg.vdna.seq_len)
         job = VerifyJob(frame, result, map_info, thumb, timer, frames, pairs, self.generation)
         if self._thread is None:
-            self._verify(job, budget_ms=0.0)
+            self._run(job, budget_ms=0.0)
             return
         old = self._slot.swap(job)
         if old is not None:
@@ -97,13 +97,15 @@ class VerifyStage:
     def _work(self) -> None:
         while not self._stop.is_set():
             job = self._slot.get(timeout=0.2)
-            if job is None:
-                continue
-            try:
-                self._verify(job, self.pipeline.cfg.verify.budget_ms)
-            except Exception as err:  # keep the runner alive; the window goes out unverified
-                self._log.warn('verify', f'verification failed: {type(err).__name__}: {err}')
-                self._emit(job)
+            if job is not None:
+                self._run(job, self.pipeline.cfg.verify.budget_ms)
+
+    def _run(self, job: VerifyJob, budget_ms: float) -> None:
+        try:
+            self._verify(job, budget_ms)
+        except Exception as err:  # keep the runner alive; the window goes out unverified
+            self._log.warn('verify', f'verification failed: {type(err).__name__}: {err}')
+            self._emit(job)
 
     def _verify(self, job: VerifyJob, budget_ms: float) -> None:
         """Verify ``job``'s candidates within ``budget_ms`` (0: no limit) and emit it."""
