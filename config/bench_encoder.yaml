@@ -9,6 +9,9 @@ shared: ../shared
 cache_dir: runs/bench/cache
 out_dir: runs/bench_encoder
 top_k: 20
+# Ground truth of windows: 'last' (newest frames within the tolerance). Under 'any' (any frame
+# pair of the two windows) every Gardens Point row is 100 % and the comparison says nothing.
+window_rule: last
 backbone:
   kind: onnx
   weights: '{shared}/models/mobilenet_v2_1.0_224.onnx'

@@ -8,6 +8,10 @@ shared: ../shared
 cache_dir: runs/bench/cache
 out_dir: runs/bench_pipeline
 top_k: 20
+# Ground truth of windows: 'any' (vdna-pr-eval's default: any frame pair of the two windows
+# within the tolerance), as the node's pipeline is scored elsewhere; 'last' compares only the
+# newest frames (config/bench_shared.yaml's rule).
+window_rule: any
 backbone:
   kind: onnx
   weights: '{shared}/models/mobilenet_v2_1.0_224.onnx'

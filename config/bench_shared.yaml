@@ -8,6 +8,10 @@ shared: ../shared
 cache_dir: runs/bench/cache
 out_dir: runs/bench
 top_k: 20
+# Ground truth of windows: 'last' compares the newest frames of a map and a query window (the
+# rule this table has always been made under); 'any' (vdna-pr-eval's default) counts any frame
+# pair, which on Gardens Point at L = 5 and +-2 frames puts most rows at 100 %.
+window_rule: last
 backbone:
   kind: onnx
   weights: '{shared}/models/mobilenet_v2_1.0_224.onnx'

@@ -71,6 +71,9 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert "selection '-2:-1' names 2 layers" in table and "unknown method 'no-such" in table
     assert '## Sequence length' in table and '| Method | 1/3 | 3/1 | 2/2 |' in table
     assert '| 11 | Conv_1 |' in table
+    # the ground-truth rule stands above every table: main, one sequence table, layers
+    assert table.count('Ground truth: window_rule `any`: a map window is a positive') == 3
+    assert 'positives within +-1 frames (window_rule `any`)' in table
     assert 'GP tiny' in capsys.readouterr().out
     # the node's pipeline: matching stage and verification, scored by the node's rule
     assert '| GP tiny R@100%P | GP tiny R@100%P verified |' in table
@@ -103,6 +106,8 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
     assert (out / 'layers_r1.png').read_bytes()[:8] == b'\x89PNG\r\n\x1a\n'
     per_method = json.loads((out / 'results' / 'GP_tiny' / 'SeqVLAD_calib.json').read_text())
     assert per_method['kind'] == 'vdna_pr_ros.eval_results'
+    assert doc['window_rule'] == 'any' and info['window_rule'] == 'any'
+    assert 'any frame of the windows' in json.dumps(per_method)
     caches = sorted(p.name for p in (tmp_path / 'cache' / 'GP_tiny').iterdir())
     assert len(caches) == 3 and caches[0].startswith('calibration-')
 
@@ -124,6 +129,19 @@ def test_bench_cli_on_tiny_gardens_point(tmp_path, capsys):
                                                               3, 2, 5)
         np.testing.assert_array_equal(fast[1], slow[1])
         np.testing.assert_allclose(fast[0], slow[0], rtol=1e-4)
+
+    # window_rule 'last' scores the same ranking on the newest frames only: every query has
+    # its own place (tolerance 1), and its positives are a subset of the 'any' rule's, so
+    # Recall@N cannot be higher, and the per-method results say which rule made them
+    cfg = DescriptorConfig(method='vdna-quantile')
+    last_out = tmp_path / 'last.json'
+    last = DatasetBench(run, 5, window_rule='last').cell(cfg, (3, 3), out=last_out)
+    anyr = DatasetBench(run, 5).cell(cfg, (3, 3))
+    assert last.status == anyr.status == 'ok' and last.queries == anyr.queries
+    assert anyr.recall == cells['VDNA quantile']['recall']
+    for n in ('1', '5'):
+        assert last.recall[n] <= anyr.recall[n]
+    assert 'last frame of the windows' in json.dumps(json.loads(last_out.read_text()))
 
 
 def test_bench_cli_reports_config_errors(tmp_path, capsys):
@@ -164,6 +182,22 @@ def test_bench_spec_validation():
                                                     'pipeline': 'fast'}]})
     with pytest.raises(ConfigError, match='does not exist'):
         load_bench('/nonexistent/bench.yaml')
+
+
+def test_bench_window_rule_is_validated():
+    assert bench_from_dict(_minimal()).window_rule == 'any'  # vdna-pr-eval's default
+    assert bench_from_dict(_minimal(window_rule='last')).window_rule == 'last'
+    with pytest.raises(ConfigError, match=r"window_rule 'newest' is not one of \['any', '"):
+        bench_from_dict(_minimal(window_rule='newest'))
+    with pytest.raises(ConfigError, match=r'window_rule: expected str, got 1'):
+        bench_from_dict(_minimal(window_rule=1))
+
+
+@pytest.mark.parametrize('name', ['shared', 'pipeline', 'encoder'])
+def test_every_bench_config_names_its_window_rule(name):
+    path = Path(__file__).resolve().parents[1] / 'config' / f'bench_{name}.yaml'
+    assert 'window_rule' in yaml.safe_load(path.read_text())  # stated, not defaulted
+    assert load_bench(path, shared='/somewhere').window_rule in ('any', 'last')
 
 
 def test_shared_bench_config_is_valid():

@@ -2,7 +2,8 @@
 Benchmark outputs: Markdown tables (paper Tables I-III), a JSON file and the layer plot.
 
 ``table.md``: rows = methods, columns = datasets, each R@1 and R@5 (percent, over queries with
-a positive), plus the descriptor size per window (and, when a row runs the node's pipeline,
+a positive; every table states the spec's ``window_rule``, the ground-truth rule of windows),
+plus the descriptor size per window (and, when a row runs the node's pipeline,
 recall at 100 % precision without and with verification per dataset); ``n/a [k]`` cells
 point to the reason under the table. Then the sequence-length study (map/query lengths) and
 R@1 per single layer.
@@ -23,7 +24,7 @@ from matplotlib.figure import Figure
 
 from vdna_pr_ros.artefacts import atomic_path
 from vdna_pr_ros.benchmark.run import Cell
-from vdna_pr_ros.benchmark.spec import BenchSpec
+from vdna_pr_ros.benchmark.spec import BenchSpec, DEFAULT_WINDOW_RULE
 from vdna_pr_ros.config import config_to_dict
 
 BENCH_KIND = 'vdna_pr_ros.bench_results'
@@ -51,6 +52,21 @@ class _Notes:
                 enumerate(self.reasons)]
 
 
+#: What each window ground-truth rule means, as the tables say it.
+RULE_TEXT = {
+    'any': 'a map window is a positive of a query window when any of its frames is within the '
+           'tolerance of any frame of the query window (the SeqVLAD convention)',
+    'last': 'a map window is a positive of a query window when their newest frames are within '
+            'the tolerance',
+}
+
+
+def rule_line(results: dict) -> str:
+    """Return the line above each table that names the ground-truth rule of its windows."""
+    rule = results.get('window_rule', DEFAULT_WINDOW_RULE)
+    return f'Ground truth: window_rule `{rule}`: {RULE_TEXT.get(rule, rule)}.'
+
+
 def _row(cells: list[str]) -> str:
     return '| ' + ' | '.join(cells) + ' |'
 
@@ -70,7 +86,8 @@ def main_table(spec: BenchSpec, results: dict) -> list[str]:
     if piped:
         for name in names:
             head += [f'{name} R@100%P', f'{name} R@100%P verified']
-    lines = [_row(head), _row(['---'] * 3 + ['---:'] * ((4 if piped else 2) * len(names)))]
+    lines = [rule_line(results), '', _row(head),
+             _row(['---'] * 3 + ['---:'] * ((4 if piped else 2) * len(names)))]
     seq_len = spec.config.vdna.seq_len
     for m in spec.methods:
         cells = [results['table'][name].get(m.label) for name in names]
@@ -100,7 +117,7 @@ def sequence_tables(spec: BenchSpec, results: dict) -> list[str]:
             continue
         notes = _Notes()
         keys = [f'{a}/{b}' for a, b in spec.sequence_lengths]
-        lines += [f'### {name}', '', _row(['Method'] + keys),
+        lines += [f'### {name}', '', rule_line(results), '', _row(['Method'] + keys),
                   _row(['---'] + ['---:'] * len(keys))]
         for label, cells in rows.items():
             lines.append(_row([label] + [
@@ -117,7 +134,8 @@ def layer_table(results: dict) -> list[str]:
         return []
     notes = _Notes()
     layer_names = results.get('layer_names', [])
-    lines = [_row(['#', 'Layer'] + [f'{ds} {m} R@1' for ds, m in columns]),
+    lines = [rule_line(results), '',
+             _row(['#', 'Layer'] + [f'{ds} {m} R@1' for ds, m in columns]),
              _row(['---:', '---'] + ['---:'] * len(columns))]
     for i, layer in enumerate(layer_names):
         lines.append(_row([str(i + 1), layer] + [
@@ -135,7 +153,8 @@ def dataset_lines(results: dict) -> list[str]:
         lines.append(
             f'- **{name}**: map `{info["map"]}`, queries `{info["query"]}`, '
             f'{info["frames"]} frames each ({info["first_frame"]} .. {info["last_frame"]}), '
-            f'positives within +-{info["tolerance"]} frames; {info["bins"]} bins, calibration '
+            f'positives within +-{info["tolerance"]} frames (window_rule '
+            f'`{info.get("window_rule", DEFAULT_WINDOW_RULE)}`); {info["bins"]} bins, calibration '
             f'`{info["calibration_id"]}` ({info["calibration_source"]}); features '
             f'{info["map_features_s"] + info["query_features_s"]:.0f} s')
     return lines

@@ -31,7 +31,7 @@ from vdna_pr_ros.backbones import build_backbone
 from vdna_pr_ros.backbones.base import Backbone
 from vdna_pr_ros.benchmark.data import (DatasetRun, frame_range, method_config,
                                         prepare_dataset, slug)
-from vdna_pr_ros.benchmark.spec import BenchSpec, MethodSpec
+from vdna_pr_ros.benchmark.spec import BenchSpec, DEFAULT_WINDOW_RULE, MethodSpec
 from vdna_pr_ros.config import Config, DescriptorConfig
 from vdna_pr_ros.errors import ConfigError, VdnaPrError
 from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, rank_windows,
@@ -72,9 +72,10 @@ def _key(cfg: DescriptorConfig) -> tuple:
 class DatasetBench:
     """Per-dataset state: built and map-fitted methods, finished cells, shared descriptors."""
 
-    def __init__(self, run: DatasetRun, top_k: int, config: Config | None = None) -> None:
+    def __init__(self, run: DatasetRun, top_k: int, config: Config | None = None,
+                 window_rule: str = DEFAULT_WINDOW_RULE) -> None:
         """Start with nothing built; ``config`` gives the matching and verify sections."""
-        self.run, self.top_k = run, top_k
+        self.run, self.top_k, self.window_rule = run, top_k, window_rule
         self.config = config or Config()
         self.meta = run.calibration.meta()
         self._methods: dict[tuple, Method | VdnaPrError] = {}
@@ -161,7 +162,8 @@ class DatasetBench:
         matching = None if pipeline == 'plain' else self.config.matching
         if pipeline == 'normalised':  # domain normalisation without sequence matching
             matching = replace(matching, sequence_length=1)
-        results, gt = evaluate_method(method, *sides, GroundTruthSpec(run.spec.tolerance),
+        gt_spec = GroundTruthSpec(run.spec.tolerance, window_rule=self.window_rule)
+        results, gt = evaluate_method(method, *sides, gt_spec,
                                       map_len, query_len, dataset=run.spec.name,
                                       extra={'label': label}, k=self.top_k, matching=matching)
         precision = {}
@@ -256,7 +258,7 @@ def train_baselines(spec: BenchSpec, backbone: Backbone) -> None:
         train_from_sources(backbone, m.train, m.selection, spec.config, m.checkpoint)
 
 
-def _dataset_info(run: DatasetRun) -> dict:
+def _dataset_info(run: DatasetRun, window_rule: str) -> dict:
     ds = run.spec
     return {'map': ds.map, 'query': ds.query, 'tolerance': ds.tolerance, 'start': ds.start,
             'stop': ds.stop, 'frames': len(run.map_feats),
@@ -264,7 +266,8 @@ def _dataset_info(run: DatasetRun) -> dict:
             'calibration_id': run.calibration.calibration_id, 'bins': run.calibration.bins,
             'calibration_file': run.calibration_file,
             'calibration_source': run.calibration.source,
-            'local_layer': run.map_feats.meta.get('local_layer'), **run.seconds}
+            'local_layer': run.map_feats.meta.get('local_layer'), 'window_rule': window_rule,
+            **run.seconds}
 
 
 def _failed_dataset(spec: BenchSpec, results: dict, ds, err: VdnaPrError) -> None:
@@ -288,7 +291,8 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
     if not chosen:
         raise ConfigError(f'no dataset named {datasets}; datasets: '
                           f'{[d.name for d in spec.datasets]}')
-    results = {'backbone_id': backbone.backbone_id, 'datasets': {}, 'table': {},
+    results = {'backbone_id': backbone.backbone_id, 'window_rule': spec.window_rule,
+               'datasets': {}, 'table': {},
                'sequence_study': {}, 'layer_study': {}}
     for ds in chosen:
         try:
@@ -296,8 +300,8 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
         except VdnaPrError as err:
             _failed_dataset(spec, results, ds, err)
             continue
-        bench = DatasetBench(run, spec.top_k, spec.config)
-        results['datasets'][ds.name] = _dataset_info(run)
+        bench = DatasetBench(run, spec.top_k, spec.config, spec.window_rule)
+        results['datasets'][ds.name] = _dataset_info(run, spec.window_rule)
         results['table'][ds.name] = table_rows(spec, bench,
                                                Path(spec.out_dir) / 'results' / slug(ds.name))
         if studies:

@@ -7,6 +7,7 @@ Layout (every key but ``datasets`` and ``methods`` optional)::
     cache_dir: runs/bench/cache        # feature caches + calibrations, reused across runs
     out_dir: runs/bench                # table.md, results.json, layers_r1.png, results/
     top_k: 20
+    window_rule: any                   # ground truth of windows: 'any' frame pair or 'last'
     backbone: {kind: onnx, weights: '{shared}/models/mobilenet_v2_1.0_224.onnx'}
     vdna: {bins: 500, seq_len: 5}      # any Config section may appear (backbone, vdna, train)
     datasets:
@@ -29,7 +30,11 @@ acceptance, each window on its own); ``verified`` adds geometric verification (t
 ``verify`` section) and recall at 100 % precision with it, scored by the node's rule
 (``vdna-pr-eval --verify``).
 Relative paths are relative to the working directory. Map frame i and query frame i of a
-dataset show the same place; positives are within ``tolerance`` frames.
+dataset show the same place; positives are within ``tolerance`` frames. ``window_rule``
+(default ``any``, the rule of ``vdna-pr-eval``) says how that applies to windows: ``any``, a
+map window is a positive when any of its frames is a positive of any frame of the query window
+(the SeqVLAD convention); ``last``, only the newest frames of the two windows are compared.
+Every table states the rule it was made under.
 """
 
 from __future__ import annotations
@@ -43,14 +48,17 @@ import yaml
 
 from vdna_pr_ros.config import Config, config_from_dict
 from vdna_pr_ros.errors import ConfigError
+from vdna_pr_ros.evaluation.ground_truth import WINDOW_RULES
 
 DEFAULT_LENGTHS = ((1, 5), (5, 1), (5, 5), (15, 15), (25, 25))
 #: What a method row runs after ranking (see the module docstring).
 PIPELINES = ('plain', 'normalised', 'matched', 'verified')
 #: Field annotations (strings under postponed evaluation) checked by type when parsing.
 _SCALARS = {'int': int, 'str': str, 'float': (int, float)}
-TOP_KEYS = {'shared', 'cache_dir', 'out_dir', 'top_k', 'datasets', 'methods', 'sequence_study',
-            'layer_study'}
+TOP_KEYS = {'shared', 'cache_dir', 'out_dir', 'top_k', 'window_rule', 'datasets', 'methods',
+            'sequence_study', 'layer_study'}
+#: The ground-truth rule of windows when a benchmark YAML does not name one.
+DEFAULT_WINDOW_RULE = 'any'
 
 
 @dataclass
@@ -109,6 +117,8 @@ class BenchSpec:
     cache_dir: str = 'runs/bench/cache'
     out_dir: str = 'runs/bench'
     top_k: int = 20
+    #: How frame ground truth applies to windows (``ground_truth.WINDOW_RULES``).
+    window_rule: str = DEFAULT_WINDOW_RULE
     #: Labels (of ``methods``) run at every length pair of ``sequence_lengths``.
     sequence_methods: list[str] = field(default_factory=list)
     sequence_lengths: list[tuple[int, int]] = field(
@@ -224,6 +234,10 @@ def bench_from_dict(data: dict, shared: str | None = None, source: str = '') -> 
                               **studies, **data, 'source': source}, 'benchmark config')
     if spec.top_k < 1:
         raise ConfigError(f'top_k must be >= 1, got {spec.top_k!r}')
+    if spec.window_rule not in WINDOW_RULES:
+        raise ConfigError(f'benchmark config {source!r}: window_rule {spec.window_rule!r} is not '
+                          f'one of {list(WINDOW_RULES)} (any: any frame pair of the two '
+                          'windows; last: their newest frames)')
     return spec
 
 
