@@ -5,9 +5,20 @@ Reads the descriptors written by ``bench/study_features.py`` and runs the very o
 node and ``vdna-pr-eval`` use (:class:`vdna_pr_ros.matching.stream.MatchingStream`): the causal
 normaliser and the search once per normalisation, then the sequence matcher and the
 acceptance for every D and speed range. Ground truth: window ``i`` of both traverses shows the
-same place (``|i - j| <= tolerance``). Writes a Markdown table and a JSON file.
+same place (``|i - j| <= tolerance``), i.e. the newest frames of the windows are compared
+(``window_rule`` ``last`` of ``vdna-pr-bench``). Writes a Markdown table and a JSON file; the
+table's first line names the pair, its part of the data and the rule.
 
-    python bench/study_matching.py --pair nordland_val --out bench/results/matching_nordland.md
+Which part does what: defaults are chosen on the Nordland training part (``--pair
+nordland_cal``, frames images-14250..19040, before the suggested split at images-19040) with
+``--select``, which appends the best setting by R@1 per speed range; the validation part
+(``nordland_val``) is then scored once with the chosen setting; Gardens Point (``gp``) is
+evaluation only::
+
+    python bench/study_matching.py --pair nordland_cal --select \
+        --out bench/results/matching_nordland_train.md
+    python bench/study_matching.py --pair nordland_val --normalisations standardise \
+        --lengths 25 --speeds 0.8-1.25 --out bench/results/matching_nordland_val.md
 """
 
 from __future__ import annotations
@@ -34,6 +45,28 @@ from vdna_pr_ros.matching.stream import map_statistics, MatchingStream  # noqa: 
 
 TOLERANCE = {'gp': 2, 'nordland_val': 1, 'nordland_cal': 1}
 SPEEDS = {'1': (1.0, 1.0, 1), '0.8-1.25': (0.8, 1.25, 5), '0.5-2': (0.5, 2.0, 9)}
+#: What each pair is for (printed on every table).
+PART = {'gp': 'Gardens Point: evaluation only, never for choosing',
+        'nordland_val': 'Nordland validation part (images-19050..23840): scored once with the '
+                        'chosen setting, never for choosing',
+        'nordland_cal': 'Nordland training part (images-14250..19040): for choosing defaults '
+                        'and thresholds'}
+RULE = 'ground truth: newest frames of the windows within the tolerance (window_rule last)'
+
+
+def select(rows: list[dict]) -> list[str]:
+    """Best setting by R@1 (ties: R@5, then the shorter D) per query statistics and speeds."""
+    lines = []
+    groups = sorted({(r['query_stats'], r['speeds']) for r in rows})
+    for qs, speeds in groups:
+        pool = [r for r in rows if (r['query_stats'], r['speeds']) == (qs, speeds)]
+        best = max(pool, key=lambda r: (round(r['r1'], 6), round(r['r5'], 6), -r['D']))
+        thr = best['ratio_t99']
+        lines.append(f'- {qs} query stats, speeds {speeds}: **{best["normalisation"]}, '
+                     f'D = {best["D"]}** (R@1 {100 * best["r1"]:.1f}, R@5 '
+                     f'{100 * best["r5"]:.1f}, ratio threshold @99%P '
+                     f'{"-" if thr is None else f"{thr:.3f}"})')
+    return lines
 
 
 def shortlists(map_desc, query_desc, cfg: MatchingConfig):
@@ -91,8 +124,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--query-stats', nargs='+', default=['causal'])
     p.add_argument('--lengths', nargs='+', type=int, default=[1, 5, 10, 15, 20, 25])
     p.add_argument('--speeds', nargs='+', default=list(SPEEDS), choices=list(SPEEDS))
+    p.add_argument('--select', action='store_true',
+                   help='append the best setting by R@1 per speed range (refused on gp and '
+                        'nordland_val: choose on the training part)')
     p.add_argument('--out', required=True)
     args = p.parse_args(argv)
+    if args.select and args.pair != 'nordland_cal':
+        p.error(f'--select chooses defaults: use --pair nordland_cal (the Nordland training '
+                f'part), not {args.pair} ({PART[args.pair]})')
     folder = Path(args.descriptors.format(pair=args.pair))
     map_desc, query_desc = np.load(folder / 'map.npy'), np.load(folder / 'query.npy')
     tol = TOLERANCE[args.pair]
@@ -115,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     agree = MatchingConfig()
     lines = [f'Pair {args.pair}: {len(map_desc)} map / {len(query_desc)} query windows, '
              f'+-{tol}; precision columns with {agree.agree_k}-of-{agree.agree_m} agreement',
-             '', head, '|' + '---|' * 11]
+             '', f'{PART[args.pair]}; {RULE}.', '', head, '|' + '---|' * 11]
     fmt = lambda v: '-' if v is None else f'{v:.3f}'  # noqa: E731
     for r in rows:
         lines.append(f'| {r["normalisation"]} | {r["query_stats"]} | {r["speeds"]} | {r["D"]} '
@@ -123,6 +162,10 @@ def main(argv: list[str] | None = None) -> int:
                      f'{100 * r["ratio_r100"]:.1f} | {100 * r["ratio_r99"]:.1f} | '
                      f'{fmt(r["ratio_t99"])} | {100 * r["score_r100"]:.1f} | '
                      f'{100 * r["score_r99"]:.1f} |')
+    if args.select:
+        lines += ['', 'Selected on this part (best R@1; ties: R@5, then the shorter D):', '']
+        lines += select(rows)
+    lines += ['', f'Command: `python bench/study_matching.py {" ".join(argv or sys.argv[1:])}`']
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text('\n'.join(lines) + '\n')
     Path(args.out).with_suffix('.json').write_text(json.dumps(rows, indent=1))

@@ -24,6 +24,21 @@ def require_shared(*parts: str) -> Path:
     return path
 
 
+def skip_unless_required(msg: str) -> None:
+    """
+    Skip a test whose environment is missing (not ../shared: e.g. mounting a small disk).
+
+    Under CI (``VDNA_PR_REQUIRE_SHARED=1``, as ``.ci/run`` sets, or ``CI=true``) it fails
+    instead: a check that CI cannot run must not pass there silently.
+    """
+    required = [f'{name}={os.environ[name]}' for name, want in
+                (('VDNA_PR_REQUIRE_SHARED', '1'), ('CI', 'true'))
+                if os.environ.get(name, '').lower() == want]
+    if required:
+        pytest.fail(f'{msg}; not skipped because {" and ".join(required)}')
+    pytest.skip(msg)
+
+
 def copy_walk(dest: Path, walk: str, frames: Iterable[int]) -> Path:
     """Copy Gardens Point ``walk``'s ``frames`` to ``dest / walk``, renumbered from 0."""
     src = require_shared('data', 'gardens_point', walk)

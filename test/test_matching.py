@@ -11,7 +11,7 @@ from vdna_pr_ros.matching.acceptance import Acceptor, ratio_test
 from vdna_pr_ros.matching.normalisation import (DomainStats, parse_normalisation,
                                                 QueryNormaliser, RunningStats)
 from vdna_pr_ros.matching.sequence import SequenceMatcher, SequenceResult, speed_ratios
-from vdna_pr_ros.matching.stream import check_matching, match_traverse
+from vdna_pr_ros.matching.stream import check_matching, match_traverse, MatchingStream
 
 
 # -- normalisation ----------------------------------------------------------------------------
@@ -136,6 +136,49 @@ def test_sequence_finds_known_paths_with_speed_changes_and_subsampled_maps(speed
     matcher = SequenceMatcher(10, speed_ratios(0.25, 2.0, 15))
     best = np.array([matcher.step(i[t], d[t]).entries[0] for t in range(n_query)])
     assert np.mean(np.abs(best[10:] - path[10:]) <= 1) > 0.95
+
+
+def _stream_path(cfg: MatchingConfig, d: np.ndarray, i: np.ndarray, n_map: int) -> np.ndarray:
+    """Run the node's matching stream over shortlists ``d`` / ``i``; (Q, 2) best entry, speed."""
+    stream = MatchingStream(cfg, DomainStats.from_descriptors(np.zeros((2, 4)), 'none'))
+    out = []
+    for t in range(len(i)):
+        match = stream.match(None, lambda _q, k, t=t: (d[t:t + 1, :k], i[t:t + 1, :k]), n_map)
+        out.append((match.sequence.entries[0], match.sequence.speeds[0]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize('speed', [1.2, 0.85])
+def test_default_speed_range_follows_a_faster_and_a_slower_traverse(speed):
+    """The shipped range (0.8-1.25 in 5 steps, D = 25) finds a path at 1.2 or 0.85 places."""
+    cfg = MatchingConfig()
+    assert (cfg.speed_min, cfg.speed_max, cfg.speed_steps) == (0.8, 1.25, 5)
+    assert cfg.sequence_length == 25
+    rng = np.random.default_rng(30)
+    n_query, n_map = 100, 300
+    path = 10 + speed * np.arange(n_query)  # map place of each query window (not integers)
+    # a valley along the path (neighbouring places look alike), noise, and a decoy that
+    # beats the true entry in half of the single windows
+    offset = np.arange(n_map)[None, :] - path[:, None]
+    dist = 1.0 - 0.6 * np.exp(-0.5 * offset ** 2) + rng.uniform(0, 0.3, (n_query, n_map))
+    fooled = np.flatnonzero(rng.random(n_query) < 0.5)
+    dist[fooled, rng.integers(0, n_map, fooled.size)] = 0.1
+    d, i = _shortlists(dist, cfg.shortlist)
+    truth = np.rint(path).astype(int)
+    single = np.mean(i[:, 0] == truth)
+    found = _stream_path(cfg, d, i, n_map)
+    full = slice(cfg.sequence_length, None)  # windows with a full sequence
+    hit = np.mean(np.abs(found[full, 0] - truth[full]) <= 1)
+    fixed = _stream_path(dataclasses.replace(cfg, speed_min=1.0, speed_max=1.0), d, i, n_map)
+    hit_fixed = np.mean(np.abs(fixed[full, 0] - truth[full]) <= 1)
+    grid = speed_ratios(cfg.speed_min, cfg.speed_max, cfg.speed_steps)
+    print(f'speed {speed}: single-window R@1 {single:.2f}, default range {hit:.3f} at median '
+          f'speed {np.median(found[full, 1]):.3f} (grid {np.round(grid, 3).tolist()}), '
+          f'speed 1 only {hit_fixed:.3f}')
+    assert single < 0.6 and hit >= 0.95
+    # the speed of the best path is a grid step next to the true speed, not 1
+    assert abs(np.median(found[full, 1]) - speed) <= 0.06
+    assert hit_fixed < hit - 0.2  # without the speed search the sequence drifts off the path
 
 
 def test_sequence_length_one_is_the_plain_ranking():

@@ -6,10 +6,12 @@ import contextlib
 import logging
 import os
 from pathlib import Path
+import shutil
 import subprocess
 import sys
 import time
 
+from conftest import skip_unless_required
 import cv2
 import numpy as np
 import pytest
@@ -34,17 +36,27 @@ def make_map(n: int, seed: int = 0) -> MapDatabase:
 
 @contextlib.contextmanager
 def small_disk(folder: Path, size: str = '256k', options: str = ''):
-    """Mount a tmpfs of ``size`` on ``folder`` (a real full disk); skip when not permitted."""
+    """
+    Mount a tmpfs of ``size`` on ``folder`` (a real full disk).
+
+    As root, or through ``sudo -n`` (a CI runner's passwordless sudo); where neither may mount
+    the test skips, and fails instead under CI (``conftest.skip_unless_required``).
+    """
     folder.mkdir(parents=True, exist_ok=True)
     opts = f'size={size}' + (f',{options}' if options else '')
-    done = subprocess.run(['mount', '-t', 'tmpfs', '-o', opts, 'tmpfs', str(folder)],
+    prefix: list[str] = []
+    if os.geteuid() != 0 and shutil.which('sudo'):  # mounted by root, owned by this user
+        prefix = ['sudo', '-n']
+        opts += f',uid={os.getuid()},gid={os.getgid()}'
+    done = subprocess.run(prefix + ['mount', '-t', 'tmpfs', '-o', opts, 'tmpfs', str(folder)],
                           capture_output=True, text=True)
     if done.returncode:
-        pytest.skip(f'cannot mount a small tmpfs here ({done.stderr.strip()}); needs root')
+        skip_unless_required(f'cannot mount a small tmpfs on {folder} '
+                             f'({done.stderr.strip()}): needs root or passwordless sudo')
     try:
         yield folder
     finally:
-        subprocess.run(['umount', '-l', str(folder)], capture_output=True)
+        subprocess.run(prefix + ['umount', '-l', str(folder)], capture_output=True)
 
 
 def test_full_disk_keeps_previous_file_and_map(tmp_path):
