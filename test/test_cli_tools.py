@@ -147,7 +147,9 @@ def test_quantile_vdna_on_real_mobilenet_subset(tmp_path, mobilenet_path):
                           '--method', 'vdna-quantile', '--seq-len', '5',
                           '--tolerance-frames', '2', '--json', str(out)]) == 0
     r1 = json.loads(out.read_text())['recall']['all_queries']['1']
-    assert r1 > 0.6
+    print(f'R@1 {r1:.3f} on 36 windows')
+    # measured 1.0 (36 of 36 windows); the floor leaves one window: 35 / 36 = 0.972
+    assert r1 >= 35 / 36
 
 
 def test_selection_applies_to_methods():

@@ -55,7 +55,20 @@ def test_claimed_pairs_verify_more_queries_and_none_wrongly(tmp_path, folders, m
     assert seq['verified_queries'] > window['verified_queries']
     assert any(int(k) >= 5 and v for k, v in seq['verified_by_frame_offset'].items())
     assert all(int(k) < 5 for k, v in window['verified_by_frame_offset'].items() if v)
+    for name, scores in (('claimed', seq), ('window', window)):
+        print(name, {k: (v['operating_point'], v['recall_at_100_precision'])
+                     for k, v in scores.items() if k.startswith('with')})
+    # accepted windows and accepted-and-verified windows (the loop closures a back-end
+    # takes) are all the right place: measured precision 1.0 both ways, every pair setting
     for scores in (seq, window):
-        assert scores['with_verification']['operating_point']['precision'] == 1.0
+        for way in ('without_verification', 'with_verification'):
+            assert scores[way]['operating_point']['precision'] == 1.0, (way, scores[way])
+    # measured with the claimed pairs: 54 of 56 queries accepted, all 54 also verified, rank 1
+    # verified in 56 of 56, recall at 100 % precision 1.0 with verification; the floors leave
+    # 2 queries of 56 (0.036)
+    accepted = seq['with_verification']['operating_point']['retrieved']
+    assert seq['without_verification']['operating_point']['retrieved'] >= 52
+    assert accepted >= 52 and seq['verified_queries'] >= 54
+    assert seq['with_verification']['recall_at_100_precision'] >= 54 / 56
     assert seq['with_verification']['recall_at_100_precision'] > \
         window['with_verification']['recall_at_100_precision']

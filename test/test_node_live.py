@@ -26,11 +26,19 @@ from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.maps.build import map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION
-from vdna_pr_ros.ros.replay import live_recall, read_bag_images
+from vdna_pr_ros.ros.replay import live_recall, read_bag_images, summarise
 
 RATE_HZ = 4.0
 #: Live and offline R@1 (and accepted fraction) may differ by this much.
 POINTS = 0.01
+#: Live R@1 with the default matching stage, verification off: measured 0.995-1.0 (1.0 on
+#: 2026-12-19 at load average 12); the floor leaves 0.015 (3 of 196 windows).
+LIVE_R1_FLOOR = 0.98
+#: Accepted windows (of 196) without verification: measured 194 (as offline); margin 4.
+ACCEPTED_FLOOR = 190
+#: Accepted and verified windows (of 196) with every default: measured 189 (load average
+#: 8-12; a window the verifier has no time for is not verified); margin 4.
+VERIFIED_FLOOR = 185
 
 
 @pytest.fixture(scope='module')
@@ -58,8 +66,14 @@ def shared_map(tmp_path_factory):
 
 
 def play(tmp_path, monkeypatch, map_path, queries, messages, rate, lockstep=None,
-         **extra) -> list[dict]:
-    """Replay ``messages`` into a node on the map; return the valid documents."""
+         summary=None, **extra) -> list[dict]:
+    """
+    Replay ``messages`` into a node on the map; return the valid documents.
+
+    ``summary`` (a dict): filled with the run's ``vdna-pr-live`` summary, scored against the
+    place ground truth (+-2 frames, any frame of the windows): recall, and the precision of
+    the accepted and of the accepted-and-verified windows.
+    """
     overrides = {'node.map_path': str(map_path), 'node.image_topic': queries.topic,
                  'node.image_transport': 'compressed', 'node.qos': 'reliable',
                  'node.top_k': 10, **extra}
@@ -70,6 +84,10 @@ def play(tmp_path, monkeypatch, map_path, queries, messages, rate, lockstep=None
         docs = list(cli.docs)
         assert not cli.invalid
         assert node.proc.poll() is None, node.log()
+        if summary is not None:
+            frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+            summary.update(summarise(cli, frame_of, MapDatabase.load(map_path).frame_indices,
+                                     2, 0.0, len(messages), rate))
     return docs
 
 
@@ -80,8 +98,9 @@ def test_live_recall_matches_offline_evaluation(tmp_path, monkeypatch, shared_ma
     # verification off: this test is about the descriptor path (see the next test); lockstep
     # from the L-th frame: a loaded machine slows the replay instead of dropping frames, so
     # the node sees the very stream the offline evaluation reads (default matching stage)
+    summary = {}
     docs = play(tmp_path, monkeypatch, map_path, queries, queries.messages, RATE_HZ,
-                lockstep=4, **{'verify.enabled': False})
+                lockstep=4, summary=summary, **{'verify.enabled': False})
     assert len(docs) >= 195, f'{len(docs)} windows for 196 possible'
     assert all(d['schema_version'] == SCHEMA_VERSION for d in docs)
     assert all(d['window']['length'] == 5 and len(d['candidates']) == 10 for d in docs)
@@ -95,7 +114,10 @@ def test_live_recall_matches_offline_evaluation(tmp_path, monkeypatch, shared_ma
     assert all(d['matching']['normalisation'] == 'standardise' for d in docs)
     assert abs(live_r1 - offline) <= POINTS, (live_r1, offline)
     assert abs(live_accepted - offline_accepted) <= POINTS, (live_accepted, offline_accepted)
-    assert live_r1 > 0.5
+    print(f"accepted {summary['accepted']} windows, precision {summary['accepted_precision']}")
+    assert live_r1 >= LIVE_R1_FLOOR  # was > 0.5
+    # every accepted window's rank 1 is the right place (measured: 194 of 194)
+    assert summary['accepted'] >= ACCEPTED_FLOOR and summary['accepted_precision'] == 1.0
     assert all(not d['verification']['enabled'] for d in docs)
 
 
@@ -148,9 +170,17 @@ def check_verified(docs: list[dict], frame_of: dict, map_frames) -> None:
 def test_live_node_verifies_with_the_frames_of_the_sequence(tmp_path, monkeypatch, shared_map):
     """Defaults on the bags: rank 1 verified in almost every window, some by earlier windows."""
     map_path, _, queries = shared_map
+    summary = {}
     docs = play(tmp_path, monkeypatch, map_path, queries, queries.messages, RATE_HZ,
-                lockstep=4)
+                lockstep=4, summary=summary)
     assert len(docs) >= 190, f'{len(docs)} windows for 196 possible'
+    print(f"accepted {summary['accepted']} windows, precision {summary['accepted_precision']};"
+          f" accepted and verified {summary['verified_accepted']}, precision "
+          f"{summary['verified_precision']}")
+    # the loop closures a back-end would take (accepted and rank 1 verified) are all right
+    # (measured: 189 of them, precision 1.0), as are the accepted ones (194, precision 1.0)
+    assert summary['accepted_precision'] == 1.0 and summary['verified_precision'] == 1.0
+    assert summary['verified_accepted'] >= VERIFIED_FLOOR
     db = MapDatabase.load(map_path)
     frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
     map_frames = db.frame_indices[:, -1]
