@@ -11,7 +11,8 @@ table's first line names the pair, its part of the data and the rule.
 
 Which part does what: defaults are chosen on the Nordland training part (``--pair
 nordland_cal``, frames images-14250..19040, before the suggested split at images-19040) with
-``--select``, which appends the best setting by R@1 per speed range; the validation part
+``--select``, which appends the best setting by R@1 and by recall at 99 % precision per speed
+range; the validation part
 (``nordland_val``) is then scored once with the chosen setting; Gardens Point (``gp``) is
 evaluation only::
 
@@ -55,17 +56,21 @@ RULE = 'ground truth: newest frames of the windows within the tolerance (window_
 
 
 def select(rows: list[dict]) -> list[str]:
-    """Best setting by R@1 (ties: R@5, then the shorter D) per query statistics and speeds."""
+    """Best setting per query statistics and speeds: by R@1, and by R@99%P (ratio)."""
     lines = []
     groups = sorted({(r['query_stats'], r['speeds']) for r in rows})
     for qs, speeds in groups:
         pool = [r for r in rows if (r['query_stats'], r['speeds']) == (qs, speeds)]
-        best = max(pool, key=lambda r: (round(r['r1'], 6), round(r['r5'], 6), -r['D']))
-        thr = best['ratio_t99']
-        lines.append(f'- {qs} query stats, speeds {speeds}: **{best["normalisation"]}, '
-                     f'D = {best["D"]}** (R@1 {100 * best["r1"]:.1f}, R@5 '
-                     f'{100 * best["r5"]:.1f}, ratio threshold @99%P '
-                     f'{"-" if thr is None else f"{thr:.3f}"})')
+        for what, key in (('R@1', 'r1'), ('R@99%P (ratio)', 'ratio_r99')):
+            # ties: R@1, R@5, then the shorter D
+            best = max(pool, key=lambda r: (round(r[key], 6), round(r['r1'], 6),
+                                            round(r['r5'], 6), -r['D']))
+            thr = best['ratio_t99']
+            lines.append(f'- {qs} query stats, speeds {speeds}, by {what}: '
+                         f'**{best["normalisation"]}, D = {best["D"]}** (R@1 '
+                         f'{100 * best["r1"]:.1f}, R@5 {100 * best["r5"]:.1f}, R@99%P (ratio) '
+                         f'{100 * best["ratio_r99"]:.1f} at threshold '
+                         f'{"-" if thr is None else f"{thr:.3f}"})')
     return lines
 
 
@@ -125,8 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--lengths', nargs='+', type=int, default=[1, 5, 10, 15, 20, 25])
     p.add_argument('--speeds', nargs='+', default=list(SPEEDS), choices=list(SPEEDS))
     p.add_argument('--select', action='store_true',
-                   help='append the best setting by R@1 per speed range (refused on gp and '
-                        'nordland_val: choose on the training part)')
+                   help='append the best setting by R@1 and by R@99%%P per speed range '
+                        '(refused on gp and nordland_val: choose on the training part)')
     p.add_argument('--out', required=True)
     args = p.parse_args(argv)
     if args.select and args.pair != 'nordland_cal':
@@ -163,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
                      f'{fmt(r["ratio_t99"])} | {100 * r["score_r100"]:.1f} | '
                      f'{100 * r["score_r99"]:.1f} |')
     if args.select:
-        lines += ['', 'Selected on this part (best R@1; ties: R@5, then the shorter D):', '']
+        lines += ['', 'Selected on this part (by R@1 or by R@99%P; ties: R@1, R@5, then the '
+                  'shorter D):', '']
         lines += select(rows)
     lines += ['', f'Command: `python bench/study_matching.py {" ".join(argv or sys.argv[1:])}`']
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
