@@ -368,7 +368,7 @@ class VerifyConfig:
     budget_ms: float = setting(100.0, between=(0.0, 1e6), dynamic=True)
     #: Order candidates verified first (each group by descriptor distance). Off by default:
     #: the acceptance decision belongs to the sequence-best candidate, so a re-rank that
-    #: changes rank 1 withdraws it (see pipeline/live.py).
+    #: changes rank 1 withdraws it (see pipeline/live_verify.py).
     rerank: bool = setting(False, dynamic=True)
     #: Focal length x in pixels of the source images (0: unknown; no relative pose then).
     fx: float = setting(0.0, between=(0.0, 1e6), dynamic=True)
