@@ -209,7 +209,7 @@
       budget_ms: 100.0
       # Order candidates verified first (each group by descriptor distance). Off by default:
       # the acceptance decision belongs to the sequence-best candidate, so a re-rank that
-      # changes rank 1 withdraws it (see pipeline/live.py).
+      # changes rank 1 withdraws it (see pipeline/live_verify.py).
       rerank: false
       # Focal length x in pixels of the source images (0: unknown; no relative pose then).
       # Range [0, 1e+06].
