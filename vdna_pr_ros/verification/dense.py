@@ -30,6 +30,15 @@ grids, with no extra network pass:
 
 The outcome is the same :class:`~vdna_pr_ros.verification.geometry.PairResult` the ORB path
 returns; :func:`dense_evidence` gives the full evidence (spread, threshold in pixels, points).
+
+Defaults (:class:`DenseParams`, from ``VerifyConfig``), chosen on Corridor and the Nordland
+training part, never on Gardens Point: ``min_inliers`` 83 is just above the 99.5th percentile
+of 800 Nordland winter-vs-summer pairs at least 2 minutes apart (4 of them reach up to 175 and
+were not inspected); Corridor's far pairs reach 183 inliers (fundamental) and 139
+(homography), so a map should store its own threshold (:func:`calibrate_min_inliers`). A
+ratio-test radius of 2 cells separated true from far pairs better than 1 on both; the
+fundamental matrix put more true pairs above the far ones on Nordland (about 8 in 10 against
+5 to 6), Corridor prefers a homography.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ import time
 import cv2
 import numpy as np
 
+from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.verification.geometry import NOT_VERIFIABLE, PairResult, REJECTED, VERIFIED
 
@@ -77,43 +87,32 @@ class DenseFeatures:
         return self.size[0] / w, self.size[1] / h
 
 
+_DEFAULTS = VerifyConfig()
+
+
 @dataclass(frozen=True)
 class DenseParams:
-    """Settings of dense verification (the ``verify.dense_*`` config fields)."""
+    """
+    Settings of dense verification: the ``verify.dense_*`` config fields, their defaults.
 
-    #: Lowe ratio on descriptor distances (1.0 = off).
-    ratio: float = 0.9
-    #: Keep only mutual nearest neighbours.
-    mutual: bool = True
-    #: The ratio test's second best is the best cell farther than this many cells from the
-    #: best (0: the plain second best). 2 separated true from far pairs better than 1 on
-    #: Corridor and Nordland.
-    ratio_radius: int = 2
-    #: Refine on the finer layer when both frames carry one.
-    refine: bool = True
-    #: RANSAC model: fundamental or homography. Fundamental: more true pairs above the far
-    #: pairs on Nordland (about 8 in 10 against 5 to 6); Corridor prefers a homography.
-    model: str = 'fundamental'
-    #: Inlier threshold in original-image pixels (0: ``ransac_cells`` x the grid cell side).
-    ransac_px: float = 0.0
-    #: Inlier threshold in grid cells (of the finest grid used) when ``ransac_px`` is 0.
-    ransac_cells: float = 0.5
-    #: RANSAC iterations at most.
-    ransac_iters: int = 2000
-    #: RANSAC confidence.
+    Each field's meaning and how its default was chosen is documented once, on the config
+    field of the same name (``verify.dense_<name>``; ``mutual`` and ``ransac_iters`` are the
+    local-feature path's fields, shared).
+    """
+
+    ratio: float = _DEFAULTS.dense_ratio
+    mutual: bool = _DEFAULTS.mutual
+    ratio_radius: int = _DEFAULTS.dense_ratio_radius
+    refine: bool = _DEFAULTS.dense_refine
+    model: str = _DEFAULTS.dense_model
+    ransac_px: float = _DEFAULTS.dense_ransac_px
+    ransac_cells: float = _DEFAULTS.dense_ransac_cells
+    ransac_iters: int = _DEFAULTS.ransac_iters
+    #: RANSAC confidence (not a config field).
     confidence: float = 0.999
-    #: Verified with at least this many inliers. Chosen on Nordland training frames (winter vs
-    #: summer, 800 pairs of places >= 2 minutes apart, fundamental matrix): above the 99.5th
-    #: percentile of their inliers (82; 4 of the 800 reach up to 175 and were not inspected:
-    #: stopped trains and look-alike stretches are candidates). Inlier counts depend on the
-    #: scene: Corridor's far pairs reach 183 (fundamental) and 139 (homography), so a map
-    #: should store its own threshold, calibrated as :func:`calibrate_min_inliers` does.
-    min_inliers: int = 83
-    #: Verified when the inliers also occupy at least this fraction of the spread grid's cells
-    #: in both images.
-    min_spread: float = 0.25
-    #: Side of the spread grid (cells per image side).
-    spread_grid: int = 4
+    min_inliers: int = _DEFAULTS.dense_min_inliers
+    min_spread: float = _DEFAULTS.dense_min_spread
+    spread_grid: int = _DEFAULTS.dense_spread_grid
 
     def __post_init__(self) -> None:
         """Reject settings that cannot work, naming the field."""
@@ -135,8 +134,8 @@ class DenseParams:
         """Build from a :class:`~vdna_pr_ros.config.VerifyConfig`'s ``dense_*`` fields."""
         return cls(cfg.dense_ratio, cfg.mutual, cfg.dense_ratio_radius, cfg.dense_refine,
                    cfg.dense_model, cfg.dense_ransac_px, cfg.dense_ransac_cells,
-                   cfg.ransac_iters, 0.999,
-                   cfg.dense_min_inliers, cfg.dense_min_spread, cfg.dense_spread_grid)
+                   cfg.ransac_iters, cls.confidence, cfg.dense_min_inliers,
+                   cfg.dense_min_spread, cfg.dense_spread_grid)
 
 
 @dataclass(frozen=True)
