@@ -60,10 +60,12 @@ class LiveRunner:
         self._stop = threading.Event()
         self._last_stamp: int | None = None
         self._threads: list[threading.Thread] = []
+        # with one pipeline thread the worker runs the backbone too
+        self._worker_encodes = self.cfg.node.pipeline_threads < 2
         if threaded:
             self._threads.append(threading.Thread(target=self._work, name='vpr_worker',
                                                   daemon=True))
-            if self.cfg.node.pipeline_threads > 1:
+            if not self._worker_encodes:
                 self._threads.append(threading.Thread(target=self._encode_work,
                                                       name='vpr_backbone', daemon=True))
         self.verify = VerifyStage(pipeline, self._lock, self.stats, self.log, self._emit_job,
@@ -140,7 +142,7 @@ class LiveRunner:
     def _work(self) -> None:
         """Worker thread: window, descriptor, search (and the backbone with one thread)."""
         while not self._stop.is_set():
-            if len(self._threads) == 1:
+            if self._worker_encodes:
                 frame = self._slot.get(timeout=0.2)
                 if frame is not None:
                     timer = self._start_timer(frame)
