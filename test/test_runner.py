@@ -88,10 +88,11 @@ def test_the_runner_imports_no_ros():
     assert subprocess.run([sys.executable, '-c', code], cwd=REPO).returncode == 0
 
 
-def test_threaded_runner_gives_the_in_order_results(walk_twice):
+@pytest.mark.parametrize('threads', [2, 1])
+def test_threaded_runner_gives_the_in_order_results(walk_twice, threads):
     frames, calib = walk_twice
-    cfg = online_config(calib)
-    offline, _ = run(cfg, frames)
+    offline, _ = run(online_config(calib), frames)
+    cfg = online_config(calib, pipeline_threads=threads)
     live, status = run(cfg, frames, threaded=True)
     assert status.dropped_frames == 0
     assert [o.result.stamp_ns for o in live] == [o.result.stamp_ns for o in offline]
