@@ -24,8 +24,9 @@ from typing import Sequence
 
 import numpy as np
 
-#: Which evidence settled a decision: the test that rejected it, or the last one it passed.
-EVIDENCE = ('none', 'sequence', 'distance', 'verification')
+#: Which evidence settled a decision: the test that rejected it, or the last one it passed
+#: ('sequence_fallback': verification could not run and the stricter sequence test decided).
+EVIDENCE = ('none', 'sequence', 'distance', 'verification', 'sequence_fallback')
 
 
 @dataclass(frozen=True)
@@ -37,6 +38,11 @@ class LoopDecision:
     loop_closure: bool
     #: One of :data:`EVIDENCE` ('none': there was no candidate).
     decided_by: str
+    #: The verifier of the cascade whose outcome counted ('' when none did).
+    verifier: str = ''
+    #: Calibrated probability that the loop closure is correct, in [0, 1] (NaN: the map
+    #: carries no calibration).
+    confidence: float = float('nan')
 
 
 def _accept(sequence: bool | None, distance: float | None, origin: str | None,

@@ -33,7 +33,7 @@ from vdna_pr_ros.maps.domain_stats import DomainStats
 from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
-from vdna_pr_ros.matching.decision import decide
+from vdna_pr_ros.matching.decision import decide, LoopDecision
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
 from vdna_pr_ros.pipeline.assembly import assemble, backbone_threads
 from vdna_pr_ros.pipeline.incremental import make_describer
@@ -261,6 +261,19 @@ class LivePipeline:
         best = candidates[0] if candidates else {}
         return decide(None if decision is None else decision.accepted, best.get('distance'),
                       best.get('origin'), self.cfg.node.accept_distance).accepted
+
+    def decide_closure(self, result: Result) -> LoopDecision:
+        """Return the loop-closure decision on ``result``'s best candidate (after verification)."""
+        best = result.candidates[0] if result.candidates else {}
+        verified = None
+        if self.verification is not None:
+            verified = bool((best.get('verification') or {}).get('verified'))
+        decision = result.decision
+        made = decide(None if decision is None else decision.accepted, best.get('distance'),
+                      best.get('origin'), self.cfg.node.accept_distance, verified)
+        if made.accepted and not result.accepted:  # re-ranked: rank 1 is another entry now
+            made = LoopDecision(False, False, 'verification')
+        return made
 
     def describe_matching(self, result: Result) -> tuple[MatchingSummary, AcceptanceSummary]:
         """Return how ``result`` was matched and the evidence and thresholds of acceptance."""

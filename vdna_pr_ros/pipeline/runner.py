@@ -217,6 +217,7 @@ class LiveRunner:
         latency = dict(timer.stages)
         latency['total'] = time.monotonic() - frame.received if frame.received else 0.0
         with self._lock:
+            result.closure = self.pipeline.decide_closure(result)
             matching, acceptance = self.pipeline.describe_matching(result)
             summary = self.pipeline.verification_summary(
                 result.reranked, self.verify is not None and self.verify.intrinsics is not None)

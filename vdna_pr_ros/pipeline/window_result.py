@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from vdna_pr_ros.matching.acceptance import Decision
+from vdna_pr_ros.matching.decision import LoopDecision
 
 
 @dataclass
@@ -40,6 +41,9 @@ class Result:
     #: Stamps of the query frames the candidates claim, newest first: the window's and, with
     #: sequence matching, those of the earlier windows of the sequence (verification.window).
     claimed_stamps: list[int] = field(default_factory=list)
+    #: The loop-closure decision on the best candidate, after verification (None until the
+    #: runner has decided).
+    closure: LoopDecision | None = None
 
 
 class MatchingSummary(NamedTuple):
