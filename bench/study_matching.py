@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 from pathlib import Path
 import sys
@@ -36,6 +37,7 @@ import numpy as np
 
 
 from vdna_pr_ros.config import MatchingConfig  # noqa: E402
+from vdna_pr_ros.evaluation.operating import closure_calibration  # noqa: E402
 from vdna_pr_ros.evaluation.precision import precision_summary  # noqa: E402
 from vdna_pr_ros.maps.domain_stats import DomainStats  # noqa: E402
 from vdna_pr_ros.maps.search import SearchIndex  # noqa: E402
@@ -63,13 +65,17 @@ def select(rows: list[dict]) -> list[str]:
         for what, key in (('R@1', 'r1'), ('R@99%P (ratio)', 'ratio_r99')):
             # ties: R@1, R@5, then the shorter D
             best = max(pool, key=lambda r: (round(r[key], 6), round(r['r1'], 6),
-                                            round(r['r5'], 6), -r['D']))
+                                            round(r['r5'], 6), -r['D'], -r['min_depth']))
             thr = best['ratio_t99']
+            conf = best['confidence']
             lines.append(f'- {qs} query stats, speeds {speeds}, by {what}: '
-                         f'**{best["normalisation"]}, D = {best["D"]}** (R@1 '
+                         f'**{best["normalisation"]}, D = {best["D"]}, min depth '
+                         f'{best["min_depth"]}** (R@1 '
                          f'{100 * best["r1"]:.1f}, R@5 {100 * best["r5"]:.1f}, R@99%P (ratio) '
                          f'{100 * best["ratio_r99"]:.1f} at threshold '
-                         f'{"-" if thr is None else f"{thr:.3f}"})')
+                         f'{"-" if thr is None else f"{thr:.3f}"}; at 100 % precision '
+                         f'{best["ratio_t100"]:.3f}; confidence logistic '
+                         f'{conf["intercept"]:.3f} + {conf["slope"]:.3f} log ratio)')
     return lines
 
 
@@ -88,9 +94,10 @@ def shortlists(map_desc, query_desc, cfg: MatchingConfig):
     return index.search(queries, min(cfg.shortlist, len(nmap)))
 
 
-def score(dist, idx, length, speeds, tol, cfg: MatchingConfig) -> dict:
+def score(dist, idx, length, speeds, tol, cfg: MatchingConfig, n_map: int) -> dict:
     """Sequence-score and accept every query in order; recall and precision figures."""
-    matcher = SequenceMatcher(length, speed_ratios(*speeds))
+    matcher = SequenceMatcher(length, speed_ratios(*speeds), min_steps=cfg.min_steps,
+                              min_depth=cfg.min_depth)
     sp = speed_ratios(*speeds)
     acceptor = Acceptor(1.0, 1.0, cfg.neighbourhood, cfg.agree_k, cfg.agree_m, sp.min(),
                         sp.max())
@@ -98,7 +105,7 @@ def score(dist, idx, length, speeds, tol, cfg: MatchingConfig) -> dict:
     top = np.full((n, 5), -1)
     best, ratio, agree = np.ones(n), np.ones(n), np.zeros(n, int)
     for i in range(n):
-        res = matcher.step(idx[i], dist[i])
+        res = matcher.step(idx[i], dist[i], n_map)
         m = min(5, res.entries.size)
         top[i, :m] = res.entries[:m]
         dec = acceptor.step(res)
@@ -115,6 +122,9 @@ def score(dist, idx, length, speeds, tol, cfg: MatchingConfig) -> dict:
         out[f'{name}_r100'] = summ['recall_at_100_precision']
         out[f'{name}_r99'] = summ['recall_at_99_precision']
         out[f'{name}_t99'] = summ['threshold_at_99_precision']
+    # the loop-closure decision's fallback threshold and confidence (maps without their own)
+    fallback, confidence = closure_calibration(np.where(never, 2.0, ratio), correct, pos)
+    out['ratio_t100'], out['confidence'] = fallback, confidence.to_dict()
     return out
 
 
@@ -128,6 +138,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--query-stats', nargs='+', default=['causal'])
     p.add_argument('--lengths', nargs='+', type=int, default=[1, 5, 10, 15, 20, 25])
     p.add_argument('--speeds', nargs='+', default=list(SPEEDS), choices=list(SPEEDS))
+    p.add_argument('--min-depths', nargs='+', type=int, default=[MatchingConfig().min_depth],
+                   help='adaptive depth: shortest sub-sequence scored (>= D: off)')
+    p.add_argument('--min-steps', nargs='+', type=int, default=[MatchingConfig().min_steps],
+                   help='fewest path steps inside the map for a path to score')
     p.add_argument('--select', action='store_true',
                    help='append the best setting by R@1 and by R@99%%P per speed range '
                         '(refused on gp and nordland_val: choose on the training part)')
@@ -148,21 +162,26 @@ def main(argv: list[str] | None = None) -> int:
             took = time.perf_counter() - t0
             for speeds in args.speeds:
                 for length in args.lengths:
-                    res = score(dist, idx, length, SPEEDS[speeds], tol, cfg)
-                    rows.append({'normalisation': norm, 'query_stats': qs, 'D': length,
-                                 'speeds': speeds, **res})
+                    for low, steps in itertools.product(args.min_depths, args.min_steps):
+                        res = score(dist, idx, length, SPEEDS[speeds], tol, dataclasses.replace(
+                            cfg, min_depth=low, min_steps=steps), len(map_desc))
+                        rows.append({'normalisation': norm, 'query_stats': qs, 'D': length,
+                                     'min_depth': min(low, length), 'min_steps': steps,
+                                     'speeds': speeds, **res})
                     print(json.dumps(rows[-1]), flush=True)
             print(f'# {norm}/{qs}: normalise + search {took:.1f} s', flush=True)
-    head = ('| normalisation | query stats | speeds | D | R@1 | R@5 | R@100%P (ratio) | '
+    head = ('| normalisation | query stats | speeds | D | min depth | min steps | R@1 | R@5 | '
+            'R@100%P (ratio) | '
             'R@99%P (ratio) | ratio thr @99%P | R@100%P (score) | R@99%P (score) |')
     agree = MatchingConfig()
     lines = [f'Pair {args.pair}: {len(map_desc)} map / {len(query_desc)} query windows, '
              f'+-{tol}; precision columns with {agree.agree_k}-of-{agree.agree_m} agreement',
-             '', f'{PART[args.pair]}; {RULE}.', '', head, '|' + '---|' * 11]
+             '', f'{PART[args.pair]}; {RULE}.', '', head, '|' + '---|' * 13]
     fmt = lambda v: '-' if v is None else f'{v:.3f}'  # noqa: E731
     for r in rows:
         lines.append(f'| {r["normalisation"]} | {r["query_stats"]} | {r["speeds"]} | {r["D"]} '
-                     f'| {100 * r["r1"]:.1f} | {100 * r["r5"]:.1f} | '
+                     f'| {r["min_depth"]} | {r["min_steps"]} | {100 * r["r1"]:.1f} | '
+                     f'{100 * r["r5"]:.1f} | '
                      f'{100 * r["ratio_r100"]:.1f} | {100 * r["ratio_r99"]:.1f} | '
                      f'{fmt(r["ratio_t99"])} | {100 * r["score_r100"]:.1f} | '
                      f'{100 * r["score_r99"]:.1f} |')

@@ -142,6 +142,15 @@
       # Consecutive query windows D whose distances a place's sequence score aggregates (1 =
       # single window). Range [1, 1000]. [ro]
       sequence_length: 25
+      # Fewest steps of a sequence path inside the searchable entries for it to score (steps
+      # before the map's first entry or in the excluded recent part carry no evidence).
+      # Range [1, 1000]. [ro]
+      min_steps: 10
+      # Shortest recent sub-sequence a sequence score may use (adaptive depth: a revisit
+      # that began fewer than D windows ago closes after this many; >= sequence_length =
+      # off, the default: shorter sub-sequences cost R@1 on the Nordland training part).
+      # Range [1, 1000]. [ro]
+      min_depth: 25
       # Slowest speed ratio searched (map entries advanced per query window). Range [0.01,
       # 100]. [ro]
       speed_min: 0.8

@@ -300,3 +300,65 @@ def test_check_matching_rejects_bad_settings():
                          ({'speed_min': 0.0}, 'speed')):
         with pytest.raises(ConfigError, match=text):
             check_matching(dataclasses.replace(MatchingConfig(), **change))
+
+
+def _revisit(start_entry: int, n_before: int = 30, n_after: int = 20, n_map: int = 120,
+             seed: int = 0):
+    """Shortlists of a stream that wanders elsewhere, then revisits entries from start_entry."""
+    rng = np.random.default_rng(seed)
+    dist = rng.uniform(0.8, 1.0, (n_before + n_after, n_map))
+    rows = np.arange(n_before, n_before + n_after)
+    dist[rows, start_entry + rows - n_before] = rng.uniform(0.1, 0.3, n_after)
+    return _shortlists(dist, 20)
+
+
+def _scores_after(matcher, d, i, limit, n_before, overlap):
+    """Return the matcher's result ``overlap`` windows into the revisit (the first is 1)."""
+    for t in range(n_before + overlap):
+        res = matcher.step(i[t], d[t], limit)
+    return res
+
+
+@pytest.mark.parametrize('min_steps, closes_after', [(5, 5), (10, 10)])
+def test_a_path_that_leaves_the_map_is_scored_on_its_steps_inside(min_steps, closes_after):
+    # the revisit starts at the map's first entry: every path back runs before entry 0
+    d, i = _revisit(start_entry=0)
+    for overlap in (closes_after - 1, closes_after, closes_after + 3):
+        res = _scores_after(SequenceMatcher(25, min_steps=min_steps), d, i, 120, 30, overlap)
+        true_entry = overlap - 1
+        if overlap < closes_after:  # too few steps inside: no score yet
+            assert res.scores[res.entries == true_entry][0] == 1.0
+        else:
+            assert res.entries[0] == true_entry and res.scores[0] < 0.45, overlap
+    # counting the steps before the map as non-matches (all steps must be inside) loses it
+    res = _scores_after(SequenceMatcher(25, min_steps=25), d, i, 120, 30, 10)
+    assert res.entries[0] != 9
+
+
+def test_the_excluded_recent_part_of_an_online_map_is_outside_too():
+    # entries >= limit are the recent ones online loop closure excludes; here the query walks
+    # the map backwards (speed -1: entries 39, 38, ...), so its paths run back into them
+    rng = np.random.default_rng(1)
+    dist = rng.uniform(0.8, 1.0, (40, 120))
+    dist[np.arange(20, 40), 39 - np.arange(20)] = rng.uniform(0.1, 0.3, 20)
+    d, i = _shortlists(dist, 20)
+    backwards = np.array([-1.0])
+    excluded = _scores_after(SequenceMatcher(25, backwards, min_steps=8), d, i, 40, 20, 10)
+    assert excluded.entries[0] == 30 and excluded.scores[0] < 0.45
+    # the same steps counted as searchable non-matches drown the ten good ones
+    searchable = _scores_after(SequenceMatcher(25, backwards, min_steps=8), d, i, 120, 20, 10)
+    assert searchable.scores[searchable.entries == 30][0] > 0.6
+
+
+def test_adaptive_depth_closes_a_revisit_that_began_inside_the_sequence():
+    # the revisit joins the map in its middle: the older windows of the sequence show other
+    # places, so the full-depth mean stays poor while a recent sub-sequence is good
+    d, i = _revisit(start_entry=50)
+    full = _scores_after(SequenceMatcher(25), d, i, 120, 30, 6)
+    adaptive = _scores_after(SequenceMatcher(25, min_depth=5, min_steps=5), d, i, 120, 30, 6)
+    assert adaptive.entries[0] == 55 and adaptive.scores[0] < 0.45
+    assert full.scores[full.entries == 55][0] > 0.7
+    # the ratio test still separates it: the best elsewhere is scored the same way
+    assert ratio_test(adaptive, 10) < 0.6
+    with pytest.raises(ConfigError, match='min_steps'):
+        SequenceMatcher(25, min_steps=0)

@@ -103,6 +103,8 @@ def test_scores_follow_the_nodes_rule_rank_one_accepted_and_verified():
                                           [False, False]]),
                     'inliers': np.array([[40, 0], [5, 30], [25, 0], [3, 2]]),
                     'frame_offset': np.array([[0, -1], [-1, 0], [2, -1], [-1, -1]]),
+                    'status': np.array([[VERIFIED, REJECTED], [REJECTED, VERIFIED],
+                                        [VERIFIED, REJECTED], [REJECTED, REJECTED]]),
                     'time_ms': np.ones(4), 'statuses': {VERIFIED: 3, REJECTED: 5}}
     scores = verified_scores(ranked, distances, gt, verification, 0.0, 20, precision)
     plain, checked = scores['without_verification'], scores['with_verification']

@@ -235,6 +235,13 @@ class MatchingConfig:
     #: Consecutive query windows D whose distances a place's sequence score aggregates
     #: (1 = single window).
     sequence_length: int = setting(25, between=(1, 1000))
+    #: Fewest steps of a sequence path inside the searchable entries for it to score (steps
+    #: before the map's first entry or in the excluded recent part carry no evidence).
+    min_steps: int = setting(10, between=(1, 1000))
+    #: Shortest recent sub-sequence a sequence score may use (adaptive depth: a revisit that
+    #: began fewer than D windows ago closes after this many; >= sequence_length = off, the
+    #: default: shorter sub-sequences cost R@1 on the Nordland training part).
+    min_depth: int = setting(25, between=(1, 1000))
     #: Slowest speed ratio searched (map entries advanced per query window).
     speed_min: float = setting(0.8, between=(0.01, 100.0))
     #: Fastest speed ratio searched.

@@ -19,13 +19,14 @@ from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, s
                                              window_frames, write_plots)
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
                                             precision_block)
-from vdna_pr_ros.evaluation.operating import recall_at_precision
+from vdna_pr_ros.evaluation.operating import closure_calibration, recall_at_precision
 from vdna_pr_ros.evaluation.verified import format_verified, source_pairs, verify_results
 from vdna_pr_ros.maps.entry_frames import entry_windows
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.maps.map_record import (calibrated_ratio, CALIBRATED_SCORE,
                                          stored_statistics)
 from vdna_pr_ros.maps.settings import merge_with_map
+from vdna_pr_ros.matching.decision import ClosureCalibration
 from vdna_pr_ros.methods import METHODS
 from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import (describe_traverse, require_window, scratch_dir,
@@ -179,17 +180,18 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
         frames = MapFrames(db)
         _verify(cfg, results, gt, query_spec, query.window_frames,
                 lambda entry, n, speed=1.0, depth=1: frames.pairs(entry, n, speed, depth,
-                                                                  query_len))
+                                                                  query_len), db)
     return _report(args, results, None, gt)
 
 
-def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs_of) -> None:
+def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs_of,
+            db: MapDatabase | None = None) -> None:
     """Add ``results['extra']['verification']`` (see evaluation.verified)."""
     if cfg.verify.features == 'none':
         raise ConfigError('--verify needs local features: --local-features orb or sift')
     results['extra']['verification'] = verify_results(
         cfg.verify, cfg.node.accept_distance, results, gt, query_spec.open_frames(),
-        query_windows, pairs_of)
+        query_windows, pairs_of, calibration=ClosureCalibration.of_map(db))
 
 
 def _report(args, results: dict, plot_inputs, gt) -> int:
@@ -236,9 +238,14 @@ def _choose_threshold(args, results: dict, gt) -> None:
                           'this pair; lower --target-precision or use longer sequences')
     print(f'ratio threshold for precision {args.target_precision}: {threshold:.4f} (recall '
           f'{100 * recall:.1f} on this pair)')
+    fallback, confidence = closure_calibration(ratio, best_ok, gt.has_positive)
+    print(f'fallback ratio threshold (100 % precision without verification): {fallback:.4f}; '
+          f'confidence P(correct) = logistic({confidence.intercept:.3f} + '
+          f'{confidence.slope:.3f} log ratio)')
     if args.write_threshold:
         db = MapDatabase.load(args.write_threshold)
         db.acceptance = {'score': CALIBRATED_SCORE, 'threshold': threshold,
+                         'fallback_threshold': fallback, 'confidence': confidence.to_dict(),
                          'target_precision': args.target_precision,
                          'recall_on_calibration_pair': recall,
                          'calibration_pair': [results['map_source'], results['query_source']],

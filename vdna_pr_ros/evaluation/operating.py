@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vdna_pr_ros.evaluation.recall import precision_recall
+from vdna_pr_ros.matching.confidence import Confidence, fit_confidence
 from vdna_pr_ros.matching.decision import loop_closure
 
 #: Target precisions swept by default (recall at 100 % and at 99 % precision).
@@ -101,6 +102,17 @@ def recall_at_precision(scores: np.ndarray, best_correct: np.ndarray,
         return 0.0, None
     best = int(np.flatnonzero(ok)[np.argmax(curve.recall[ok])])
     return float(curve.recall[best]), float(curve.thresholds[best])
+
+
+def closure_calibration(ratio, best_ok, has_positive) -> tuple[float, Confidence]:
+    """
+    Return the loop-closure decision's calibration on a pair: fallback threshold, confidence.
+
+    The fallback threshold is the ratio threshold at 100 % precision without verification (0
+    when none reaches it); the confidence is fitted on the windows with a ratio (<= 1).
+    """
+    _, fallback = recall_at_precision(ratio, best_ok, has_positive, 1.0)
+    return (0.0 if fallback is None else float(fallback)), fit_confidence(ratio, best_ok)
 
 
 def _score(score: np.ndarray, retrieved: np.ndarray, correct: np.ndarray,

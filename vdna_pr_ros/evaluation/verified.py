@@ -2,16 +2,16 @@
 Scores with and without geometric verification, from one ranking, by the node's rule.
 
 The node's decision is on its best candidate (rank 1 after sequence matching): a loop closure
-is trusted when that candidate is accepted and, with verification on, verified
-(:mod:`vdna_pr_ros.matching.decision`; the candidates document's ``accepted`` and
-``verification.verified``). Without verification a query is retrieved when accepted; with
-verification when accepted and its rank 1 verified, both scored by
+is trusted when that candidate is accepted and, with verification on, verified, or, when
+verification cannot run on it (not verifiable, not available), its ratio is within the
+stricter fallback threshold (:mod:`vdna_pr_ros.matching.decision`). Without verification a
+query is retrieved when accepted; with verification when it closes a loop so, both scored by
 :func:`vdna_pr_ros.evaluation.operating.operating_precision`. Recall at 100 % precision sweeps
 the acceptance score (results' ``precision`` block; without one, the best distance, and
-acceptance is ``distance <= accept_distance`` when that is set): with verification, unverified
-queries get an infinite score and count as wrong, so they are never retrieved below the
-loosest threshold and never at 100 % precision. Recall's denominator is always the queries
-with a positive.
+acceptance is ``distance <= accept_distance`` when that is set): with verification, queries
+that cannot close a loop get an infinite score and count as wrong, so they are never
+retrieved below the loosest threshold and never at 100 % precision. Recall's denominator is
+always the queries with a positive.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
-from vdna_pr_ros.matching.decision import accept_best
+from vdna_pr_ros.matching.decision import accept_best, ClosureCalibration, UNVERIFIABLE
 from vdna_pr_ros.verification import (
     FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
     status_counts, Verifier)
@@ -51,6 +51,7 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
     inliers = np.zeros((len(ranked), top), np.int64)
     verified = np.zeros((len(ranked), top), bool)
     offsets = np.full((len(ranked), top), -1, np.int64)
+    status = np.full((len(ranked), top), 'off', dtype=object)
     times = np.zeros(len(ranked))
     counts: dict[str, int] = {}
     for q in tqdm(range(len(ranked)), desc='verifying', disable=not progress, leave=False):
@@ -63,11 +64,12 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
         inliers[q] = [r.inliers for r in results]
         verified[q] = [r.verified for r in results]
         offsets[q] = [r.frame_offset if r.verified else -1 for r in results]
+        status[q, :len(results)] = [r.status for r in results]
         times[q] = sum(r.time_ms for r in results)
         for status, n in status_counts(results).items():
             counts[status] = counts.get(status, 0) + n
     return {'inliers': inliers, 'verified': verified, 'frame_offset': offsets,
-            'time_ms': times, 'statuses': counts}
+            'status': status, 'time_ms': times, 'statuses': counts}
 
 
 def sequence_paths(results: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -106,15 +108,32 @@ def _face(scored: DecisionScore, **settings) -> dict:
             'recall_at_100_precision': scored.at(1.0).recall}
 
 
+def closable(verification: dict, ratio: np.ndarray,
+             calibration: ClosureCalibration | None) -> tuple[np.ndarray, np.ndarray]:
+    """
+    Per query: whether its rank 1's verification lets it close a loop, and whether by fallback.
+
+    Verified closes; not verifiable / not available closes when the ratio is within the
+    calibration's fallback threshold (:func:`vdna_pr_ros.matching.decision.decide`).
+    """
+    status = np.asarray(verification['status'])[:, 0]
+    fallback = np.isin(status, UNVERIFIABLE) & (
+        np.asarray(ratio, np.float64) <= (calibration.fallback_ratio if calibration else 0.0))
+    return (status == 'verified') | fallback, fallback
+
+
 def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
                     verification: dict, accept_distance: float, min_inliers: int,
-                    precision: dict | None = None) -> dict:
+                    precision: dict | None = None,
+                    calibration: ClosureCalibration | None = None) -> dict:
     """Precision/recall at the operating point and recall at 100 % precision, both ways."""
     rows = np.arange(len(ranked))
     score, accepted, score_name = _acceptance(distances, precision, accept_distance)
     first_verified = verification['verified'][:, 0]
+    ratio = score if score_name == 'ratio' else np.ones(len(score))
+    closes, by_fallback = closable(verification, ratio, calibration)
     scored = operating_precision(score, accepted, gt.contains(rows, ranked[:, 0]),
-                                 gt.has_positive, first_verified, score_name, (1.0,))
+                                 gt.has_positive, closes, score_name, (1.0, 0.99))
     offsets = verification['frame_offset'][:, 0]
     times = verification['time_ms']
     gate = {'accept_distance': float(accept_distance)}
@@ -122,6 +141,9 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
         'rule': 'rank 1 accepted (and verified)', 'score': score_name,
         'without_verification': _face(scored.accepted, **gate),
         'with_verification': _face(scored.loop_closures, min_inliers=int(min_inliers), **gate),
+        'loop_closure_recall_at_99_precision': scored.loop_closures.at(0.99).recall,
+        'fallback_ratio': calibration.fallback_ratio if calibration else 0.0,
+        'closures_by_fallback': int(np.count_nonzero(by_fallback & accepted)),
         'queries': len(ranked), 'queries_with_positive': scored.accepted.point.with_positive,
         'verified_queries': int(np.count_nonzero(first_verified)),
         'verified_in_top_k': int(np.count_nonzero(verification['verified'].any(axis=1))),
@@ -145,6 +167,10 @@ def format_verified(scores: dict) -> str:
         lines.append(f'{label}: R@100%P {100 * part["recall_at_100_precision"]:5.1f}  '
                      f'operating point P {100 * op["precision"]:5.1f} R {100 * op["recall"]:5.1f}'
                      f' ({op["retrieved"]} retrieved)')
+    lines.append(f'loop closures (the decision: verified, or not verifiable and ratio <= '
+                 f'{scores["fallback_ratio"]:.3f}): R@99%P '
+                 f'{100 * scores["loop_closure_recall_at_99_precision"]:.1f}, '
+                 f'{scores["closures_by_fallback"]} accepted windows closed by the fallback')
     t = scores['verify_ms_per_query']
     lines.append(f'rank 1 verified for {scores["verified_queries"]}/{scores["queries"]} queries '
                  f'(by frame pair offset {scores["verified_by_frame_offset"]}); '
@@ -155,7 +181,8 @@ def format_verified(scores: dict) -> str:
 
 def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
                           query_of: Callable[[int], QueryFrames], pairs_of: ClaimedPairs,
-                          accept_distance: float, progress: bool = True) -> dict:
+                          accept_distance: float, progress: bool = True,
+                          calibration: ClosureCalibration | None = None) -> dict:
     """Verify the ranking of an evaluation's ``results`` and score it both ways."""
     per_query = results['per_query']
     ranked = np.asarray(per_query['top_k_indices'], np.int64)
@@ -165,7 +192,7 @@ def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
     verification = verify_ranking(verifier, ranked, query_of, pairs_of,
                                   verifier.intrinsics, None, progress, speeds, depth)
     scores = verified_scores(ranked, distances, gt, verification, accept_distance,
-                             verifier.cfg.min_inliers, results.get('precision'))
+                             verifier.cfg.min_inliers, results.get('precision'), calibration)
     scores['config'] = {k: getattr(verifier.cfg, k) for k in (
         'features', 'max_features', 'max_side', 'ratio', 'mutual', 'ransac_px', 'min_inliers',
         'top_k', 'window_pairs')}
@@ -205,9 +232,13 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results:
 
 def verify_results(verify_cfg, accept_distance: float, results: dict, gt: GroundTruth,
                    query_frames: Iterable, query_windows: np.ndarray,
-                   pairs_of: ClaimedPairs, progress: bool = True) -> dict:
+                   pairs_of: ClaimedPairs, progress: bool = True,
+                   calibration: ClosureCalibration | None = None) -> dict:
     """
     Verify an evaluation's ranking with the queries' claimed frames; return the scores.
+
+    ``calibration``: the map's (or the default) fallback threshold for the loop-closure
+    decision where verification cannot run.
 
     ``query_frames``: the query source's frames (only the claimed ones are described);
     ``query_windows`` (Q, L): each query window's frame numbers, in stream order.
@@ -223,4 +254,4 @@ def verify_results(verify_cfg, accept_distance: float, results: dict, gt: Ground
     def query_of(q: int) -> QueryFrames:
         return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])
     return evaluate_verification(verifier, results, gt, query_of, pairs_of, accept_distance,
-                                 progress)
+                                 progress, calibration)

@@ -13,6 +13,14 @@ CALIBRATED_SCORE = 'ratio'
 #: by ``python bench/study_matching.py --pair nordland_cal ...`` (README): what maps that
 #: carry no calibrated threshold of their own are accepted with.
 DEFAULT_RATIO = 0.964
+#: The ratio threshold for 100 % precision on the same pair and settings, without
+#: verification: what the loop-closure decision falls back to when verification cannot run
+#: (``vdna_pr_ros.matching.decision``), for maps that carry no threshold of their own. On
+#: that pair it equals the 99 % threshold: no wrong window there has a ratio below 0.964.
+DEFAULT_FALLBACK_RATIO = 0.964
+#: The confidence model fitted on the same pair (``vdna_pr_ros.matching.confidence``).
+DEFAULT_CONFIDENCE = {'model': 'logistic', 'feature': 'log_ratio', 'intercept': -1.158,
+                      'slope': -54.615}
 
 
 def attach_statistics(db: MapDatabase, normalisation: str) -> DomainStats | None:
@@ -45,3 +53,24 @@ def calibrated_ratio(db: MapDatabase | None) -> float:
     except (KeyError, TypeError, ValueError) as err:
         raise ArtefactFormatError(f'map {db.map_id}: its acceptance record '
                                   f'{db.acceptance!r} has no usable threshold') from err
+
+
+def calibrated_closure(db: MapDatabase | None) -> tuple[float, dict]:
+    """
+    Return the map's fallback ratio threshold and confidence record, else the defaults.
+
+    Maps calibrated before these existed carry only ``threshold``: they get the defaults.
+    """
+    record = db.acceptance if db is not None else {}
+    if record.get('score') != CALIBRATED_SCORE:
+        record = {}
+    try:
+        fallback = float(record.get('fallback_threshold', DEFAULT_FALLBACK_RATIO))
+    except (TypeError, ValueError) as err:
+        raise ArtefactFormatError(f'map {db.map_id}: its acceptance record has no usable '
+                                  f'fallback_threshold ({record!r})') from err
+    confidence = record.get('confidence', DEFAULT_CONFIDENCE)
+    if not isinstance(confidence, dict):
+        raise ArtefactFormatError(f'map {db.map_id}: its acceptance record has no usable '
+                                  f'confidence model ({record!r})')
+    return fallback, dict(confidence)

@@ -9,24 +9,55 @@ Three pieces of evidence, in this order, each able to reject:
 * ``distance``: ``node.accept_distance``, an optional gate on the best candidate's
   single-window distance (off when <= 0). Without sequence evidence it is the only test, so a
   store candidate is accepted only when the gate is on and holds;
-* ``verified``: geometric verification of the best candidate (None when verification is off).
+* ``verification``: the geometric verification outcome of the best candidate (None when
+  verification is off). ``verified`` closes the loop and ``rejected`` (or ``skipped``: no
+  time to look) does not. When verification cannot run at all (``not_verifiable``: a frame
+  too small or featureless; ``not_available``: the entry stores no features) the decision
+  falls back to the sequence evidence held to a stricter ratio threshold, calibrated for
+  100 % precision without verification (:class:`ClosureCalibration`, stored in the map).
 
 A window is *accepted* when the first two hold and a *loop closure* (what a SLAM back-end
-should add) when it is accepted and, with verification on, verified. The node
-(:meth:`~vdna_pr_ros.pipeline.live.LivePipeline`), the offline evaluation and the scoring of
-live runs all decide through :func:`decide` or :func:`loop_closure`.
+should add) when it is accepted and its verification (or the fallback) holds. Every decision
+carries a calibrated confidence (:mod:`.confidence`) and names the evidence that decided. The
+node (:meth:`~vdna_pr_ros.pipeline.live.LivePipeline.decide_closure`), the offline evaluation
+and the scoring of live runs all decide through :func:`decide` or :func:`loop_closure`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+import math
 from typing import Sequence
 
 import numpy as np
 
+from vdna_pr_ros.maps.map_record import calibrated_closure
+from vdna_pr_ros.matching.confidence import Confidence
+
 #: Which evidence settled a decision: the test that rejected it, or the last one it passed
 #: ('sequence_fallback': verification could not run and the stricter sequence test decided).
 EVIDENCE = ('none', 'sequence', 'distance', 'verification', 'sequence_fallback')
+
+
+#: Verification outcomes that say nothing about the pair (the fallback decides).
+UNVERIFIABLE = ('not_verifiable', 'not_available')
+
+
+@dataclass(frozen=True)
+class ClosureCalibration:
+    """What a map stores for the decision: the fallback threshold and the confidence model."""
+
+    #: Ratio threshold when verification cannot run (100 % precision on the calibration
+    #: pair without verification); 0 turns the fallback off.
+    fallback_ratio: float
+    #: The confidence model (None: confidences are NaN).
+    confidence: Confidence | None = None
+
+    @classmethod
+    def of_map(cls, db) -> 'ClosureCalibration':
+        """Return the calibration stored in map ``db`` (a MapDatabase or None: defaults)."""
+        fallback, record = calibrated_closure(db)
+        return cls(fallback, Confidence.from_dict(record))
 
 
 @dataclass(frozen=True)
@@ -63,18 +94,28 @@ def _accept(sequence: bool | None, distance: float | None, origin: str | None,
 
 
 def decide(sequence: bool | None, distance: float | None, origin: str | None, gate: float,
-           verified: bool | None = None) -> LoopDecision:
+           verification: str | None = None, ratio: float = 1.0,
+           calibration: ClosureCalibration | None = None, verifier: str = '') -> LoopDecision:
     """
     Decide on one window's best candidate (evidence as in the module docstring).
 
     ``distance``: its single-window distance (None: outside the single-window shortlist);
     ``origin``: ``'map'`` or ``'store'``, None when the window has no candidate; ``gate``:
-    ``node.accept_distance``.
+    ``node.accept_distance``; ``verification``: the best candidate's verification status
+    (None: verification off); ``ratio``: its ratio test value; ``verifier``: the verifier
+    whose outcome that is.
     """
     accepted, decided_by = _accept(sequence, distance, origin, gate)
-    if accepted and verified is not None:
-        decided_by = 'verification'
-    return LoopDecision(bool(accepted), bool(loop_closure(accepted, verified)), decided_by)
+    closure, used = accepted, ''
+    if accepted and verification is not None:
+        fallback = calibration.fallback_ratio if calibration is not None else 0.0
+        if verification in UNVERIFIABLE:
+            closure, decided_by = bool(ratio <= fallback), 'sequence_fallback'
+        else:
+            closure, decided_by, used = verification == 'verified', 'verification', verifier
+    model = calibration.confidence if calibration is not None else None
+    confidence = float(model(ratio)) if model is not None and origin is not None else math.nan
+    return LoopDecision(bool(accepted), bool(closure), decided_by, used, confidence)
 
 
 def loop_closure(accepted, verified):

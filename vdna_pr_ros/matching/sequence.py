@@ -10,6 +10,19 @@ speed ratio ``v`` (map entries advanced per query window) is scored by the mean 
 distance along the straight path ``round(c - v * s)``, ``s = 0 .. D - 1``, through the recent
 shortlists; its sequence score is the best over the speeds (lower is better, in [0, 1]).
 
+Two refinements keep the first places of a trajectory and short revisits matchable:
+
+* **Boundaries.** A path step that falls outside the searchable entries (before the map's
+  first entry, past its newest, into the recent part an online map excludes) carries no
+  evidence: the path is scored on its steps inside, and only when at least ``min_steps`` of
+  them are (else it scores 1). Counting outside steps as non-matches would make the map's
+  first places, where a robot coming home closes its loop, unable to win a sequence.
+* **Adaptive depth.** A revisit that began a few windows ago shares only those windows with
+  the map; the older ones show the way there. With ``min_depth`` < D the score is the best
+  mean over the path's recent sub-sequences ``s = 0 .. d - 1``, ``min_depth <= d <= D``, so a
+  loop closes after ``min_depth`` windows of overlap rather than after D. Every candidate is
+  scored the same way, so the ratio test still compares like with like.
+
 Only ``K x speeds x D`` look-ups per query: the cost does not grow with the map. Speeds below 1
 match a robot slower than the map's keyframing (a map built from every N-th window is speed
 1 / N). A window reset (a gap, stamps going backwards) restarts the sequence; with D = 1 the
@@ -79,12 +92,20 @@ class SequenceMatcher:
     """Stateful, causal scorer: feed each query window's shortlist in stream order."""
 
     def __init__(self, length: int = 1, speeds: np.ndarray | None = None,
-                 spread: int = 5) -> None:
-        """Aggregate ``length`` (D) windows at each of ``speeds`` (default: 1 only)."""
-        if length < 1 or spread < 0:
-            raise ConfigError(f'sequence_length must be >= 1 and spread >= 0, got {length} '
-                              f'and {spread}')
+                 spread: int = 5, min_steps: int = 1, min_depth: int = 0) -> None:
+        """
+        Aggregate ``length`` (D) windows at each of ``speeds`` (default: 1 only).
+
+        ``min_steps``: fewest path steps inside the searchable entries for a path to score;
+        ``min_depth``: shortest recent sub-sequence scored (0 or >= D: the full depth only).
+        """
+        if length < 1 or spread < 0 or min_steps < 1 or min_depth < 0:
+            raise ConfigError(f'sequence_length and min_steps must be >= 1, spread and '
+                              f'min_depth >= 0, got {length}, {min_steps}, {spread} and '
+                              f'{min_depth}')
         self.length, self.spread = int(length), int(spread)
+        self.min_steps = int(min_steps)
+        self.min_depth = int(min_depth) if 0 < min_depth < length else int(length)
         self.speeds = np.asarray([1.0] if speeds is None else speeds, np.float64)
         self._steps = np.arange(self.length)
         self._history: deque[_Shortlist] = deque(maxlen=self.length)
@@ -135,9 +156,30 @@ class SequenceMatcher:
         rel = np.empty(path.shape)
         for s, past in enumerate(self._history):
             rel[:, :, s] = past.lookup(path[:, :, s])
-        per_speed = rel.mean(axis=2)
-        best = per_speed.argmin(axis=1)
-        scores = per_speed[np.arange(cand.size), best]
+        inside = (path >= 0) & (path < top)
+        full, recent = self.path_scores(rel, inside)
+        # the speed from the whole path (short sub-sequences barely tell speeds apart)
+        best = full.argmin(axis=1)
+        scores = recent[np.arange(cand.size), best]
         order = np.lexsort((np.nan_to_num(own, nan=np.inf), scores))
         return SequenceResult(cand[order], scores[order], own[order],
                               self.speeds[best][order], depth)
+
+    def path_scores(self, rel: np.ndarray, inside: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """
+        Score paths from their steps' relative distances ``rel`` (..., S), newest step first.
+
+        Only steps ``inside`` the searchable entries count, and a sub-sequence scores only
+        with at least ``min_steps`` of them (1 where it has fewer). Return the whole path's
+        score and the best over its recent sub-sequences of ``min_depth`` .. S steps.
+        """
+        total = np.cumsum(np.where(inside, rel, 0.0), axis=-1)
+        count = np.cumsum(inside, axis=-1)
+        depth = rel.shape[-1]
+        first = min(self.min_depth, depth) - 1
+        total, count = total[..., first:], count[..., first:]
+        # just after a reset the whole history may be shorter than min_steps
+        need = min(self.min_steps, depth)
+        mean = np.where(count >= need, total / np.maximum(count, 1), 1.0)
+        return mean[..., -1], mean.min(axis=-1)

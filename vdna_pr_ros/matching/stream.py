@@ -38,7 +38,8 @@ def check_matching(cfg: MatchingConfig) -> None:
     for name in ('warmup', 'memory', 'neighbourhood'):
         if getattr(cfg, name) < 0:
             raise ConfigError(f'matching.{name} must be >= 0, got {getattr(cfg, name)}')
-    for name in ('sequence_length', 'shortlist', 'agree_k', 'agree_m'):
+    for name in ('sequence_length', 'shortlist', 'agree_k', 'agree_m', 'min_steps',
+                 'min_depth'):
         if getattr(cfg, name) < 1:
             raise ConfigError(f'matching.{name} must be >= 1, got {getattr(cfg, name)}')
     if cfg.agree_k > cfg.agree_m:
@@ -86,7 +87,8 @@ class MatchingStream:
         self.ratio = effective_ratio(cfg, calibrated_ratio)
         self.normaliser = QueryNormaliser(map_stats, cfg.warmup, cfg.memory, batch_stats)
         speeds = speed_ratios(cfg.speed_min, cfg.speed_max, cfg.speed_steps)
-        self.sequence = SequenceMatcher(cfg.sequence_length, speeds)
+        self.sequence = SequenceMatcher(cfg.sequence_length, speeds, min_steps=cfg.min_steps,
+                                        min_depth=cfg.min_depth)
         self.acceptor = Acceptor(cfg.accept_score, self.ratio, cfg.neighbourhood, cfg.agree_k,
                                  cfg.agree_m, float(speeds.min()), float(speeds.max()))
 

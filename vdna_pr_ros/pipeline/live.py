@@ -33,7 +33,7 @@ from vdna_pr_ros.maps.domain_stats import DomainStats
 from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
-from vdna_pr_ros.matching.decision import decide, LoopDecision
+from vdna_pr_ros.matching.decision import ClosureCalibration, decide, LoopDecision
 from vdna_pr_ros.matching.stream import effective_ratio, map_statistics, MatchingStream
 from vdna_pr_ros.pipeline.assembly import assemble, backbone_threads
 from vdna_pr_ros.pipeline.incremental import make_describer
@@ -107,6 +107,8 @@ class LivePipeline:
             self.map = LiveMap(None, record)
         self.map.topic = node.image_topic
         self.matching = build_matching(cfg, stored)
+        self.closure_calibration = ClosureCalibration.of_map(
+            stored.db if stored is not None else None)
         transform = None if self.matching.map_stats.kind == 'none' else \
             self.matching.normalise_map
         self.map.configure_index(node.index, node.index_approx_above, transform)
@@ -265,14 +267,17 @@ class LivePipeline:
     def decide_closure(self, result: Result) -> LoopDecision:
         """Return the loop-closure decision on ``result``'s best candidate (after verification)."""
         best = result.candidates[0] if result.candidates else {}
-        verified = None
+        status = None
         if self.verification is not None:
-            verified = bool((best.get('verification') or {}).get('verified'))
+            status = (best.get('verification') or {}).get('status', 'off')
         decision = result.decision
         made = decide(None if decision is None else decision.accepted, best.get('distance'),
-                      best.get('origin'), self.cfg.node.accept_distance, verified)
+                      best.get('origin'), self.cfg.node.accept_distance, status,
+                      1.0 if decision is None else decision.ratio, self.closure_calibration,
+                      self.cfg.verify.features)
         if made.accepted and not result.accepted:  # re-ranked: rank 1 is another entry now
-            made = LoopDecision(False, False, 'verification')
+            made = dataclasses.replace(made, accepted=False, loop_closure=False,
+                                       decided_by='verification')
         return made
 
     def describe_matching(self, result: Result) -> tuple[MatchingSummary, AcceptanceSummary]:
