@@ -61,7 +61,13 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
         best = out.result.candidates[0] if out.result.candidates else None
         closure = out.result.closure
         right = best is not None and abs((best['stamp_ns'] - T0) // period - i) <= tol
-        rows.append((i, closure.loop_closure, closure.accepted, right, closure.decided_by))
+        rows.append((i, closure.loop_closure, closure.accepted, right, str(closure.decided_by)))
+        if closure.accepted and not right:
+            print(f'wrong accepted: revisit frame {i} -> map frame '
+                  f'{(best["stamp_ns"] - T0) // period}, closure {closure.loop_closure}, '
+                  f'inliers {(best.get("verification") or {}).get("inliers")}, ratio '
+                  f'{out.result.decision.ratio:.3f}, score {out.result.decision.score:.3f}, '
+                  f'speed {best["speed"]:.2f}')
     i, closed, accepted, right, by = (np.array(c) for c in zip(*rows))
     first = int(i[closed].min()) if closed.any() else None
     return {'revisit_windows': len(rows), 'closures': int(closed.sum()),

@@ -240,9 +240,10 @@
       # CLAHE tiles per image side. [ro]
       clahe_tiles: 8
       # Local features: images whose shorter side is below this (pixels) are upsampled to it
-      # before detection (0: never; min_side still decides what is verifiable, so set it no
-      # higher than this to verify small frames). [ro]
-      upsample_to: 0
+      # (at most to max_side) before detection, so ORB's pyramid and border leave corners to
+      # find (0: never). Whether a frame is verifiable at all is min_side's, on the frame as
+      # it comes. Range [0, 16384]. [ro]
+      upsample_to: 480
       # Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared
       # with L2 like SIFT's). Only with features: sift. [ro]
       rootsift: false

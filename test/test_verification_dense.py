@@ -21,7 +21,7 @@ from vdna_pr_ros.evaluation.lowlight import low_light
 from vdna_pr_ros.io.images import read_image_file
 from vdna_pr_ros.verification import (
     calibrate_min_inliers, dense_evidence, dense_features, dense_features_batch, DenseParams,
-    FeatureExtractor, NOT_VERIFIABLE, REJECTED, VERIFIED, verify_dense)
+    extractor_settings, FeatureExtractor, NOT_VERIFIABLE, REJECTED, VERIFIED, verify_dense)
 from vdna_pr_ros.verification.dense import grid_maps, spread
 from vdna_pr_ros.verification.features import root_sift
 
@@ -206,15 +206,23 @@ def test_low_light_is_seeded_dark_noisy_and_checks_its_input():
 
 
 def test_image_side_options_are_off_by_default_and_describe_themselves():
-    plain = FeatureExtractor.from_config(VerifyConfig())
+    plain = FeatureExtractor()
     assert set(plain.describe()) == {'kind', 'max_features', 'max_side', 'min_side',
                                      'descriptor_bytes', 'norm'}
+    # the default upsamples small frames (recorded in the description); CLAHE stays off
+    default = FeatureExtractor.from_config(VerifyConfig())
+    assert default.describe()['upsample_to'] == 480 and 'clahe' not in default.describe()
     helped = FeatureExtractor.from_config(VerifyConfig(clahe=True, upsample_to=480,
                                                        min_side=240))
     assert helped.describe()['clahe'] and helped.describe()['upsample_to'] == 480
-    # a 160x120 frame: too small for min_side 240 as it is, verifiable once upsampled
-    assert not FeatureExtractor(min_side=240).verifiable(160, 120)
-    assert helped.verifiable(160, 120) and helped.upsample_scale(160, 120) == 4.0
+    # a 160x120 frame: upsampled 4x for detection, yet too small for min_side 240 either way
+    # (upsampling finds its corners, it cannot add structure)
+    assert helped.upsample_scale(160, 120) == 4.0 and not helped.verifiable(160, 120)
+    assert default.verifiable(160, 120) and not default.verifiable(64, 32)
+    assert len(default.extract(np.zeros((32, 64, 3), np.uint8))) == 0
+    # a map's record gives back the settings its features were made with
+    assert extractor_settings(plain.describe())['upsample_to'] == 0
+    assert extractor_settings(helped.describe())['clahe'] is True
     with pytest.raises(ConfigError, match='rootsift needs features: sift'):
         FeatureExtractor(rootsift=True)
     with pytest.raises(ConfigError, match='upsample_to'):

@@ -395,9 +395,10 @@ class VerifyConfig:
     #: CLAHE tiles per image side.
     clahe_tiles: int = 8
     #: Local features: images whose shorter side is below this (pixels) are upsampled to it
-    #: before detection (0: never; min_side still decides what is verifiable, so set it no
-    #: higher than this to verify small frames).
-    upsample_to: int = 0
+    #: (at most to max_side) before detection, so ORB's pyramid and border leave corners to
+    #: find (0: never). Whether a frame is verifiable at all is min_side's, on the frame as
+    #: it comes.
+    upsample_to: int = setting(480, between=(0, 16384))
     #: Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared with
     #: L2 like SIFT's). Only with features: sift.
     rootsift: bool = False

@@ -31,7 +31,7 @@ from vdna_pr_ros.methods import METHODS
 from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import (describe_traverse, require_window, scratch_dir,
                                            traverse_windows)
-from vdna_pr_ros.verification import MapFrames
+from vdna_pr_ros.verification import extractor_settings, MapFrames
 
 
 def parser() -> argparse.ArgumentParser:
@@ -176,7 +176,8 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
         if db.local_features is None:
             raise ConfigError(f'--verify: the map {args.map} holds no local features; rebuild '
                               'it with vdna-pr-map (local features are on by default)')
-        cfg.verify.features = db.local_features.info['kind']
+        cfg = dataclasses.replace(cfg, verify=dataclasses.replace(
+            cfg.verify, **extractor_settings(db.local_features.info)))
         frames = MapFrames(db)
         _verify(cfg, results, gt, query_spec, query.window_frames,
                 lambda entry, n, speed=1.0, depth=1: frames.pairs(entry, n, speed, depth,

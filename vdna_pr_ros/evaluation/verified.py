@@ -51,7 +51,7 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
     inliers = np.zeros((len(ranked), top), np.int64)
     verified = np.zeros((len(ranked), top), bool)
     offsets = np.full((len(ranked), top), -1, np.int64)
-    status = np.full((len(ranked), top), 'off', dtype=object)
+    rank_status = np.full((len(ranked), top), 'off', dtype=object)
     times = np.zeros(len(ranked))
     counts: dict[str, int] = {}
     for q in tqdm(range(len(ranked)), desc='verifying', disable=not progress, leave=False):
@@ -64,12 +64,12 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
         inliers[q] = [r.inliers for r in results]
         verified[q] = [r.verified for r in results]
         offsets[q] = [r.frame_offset if r.verified else -1 for r in results]
-        status[q, :len(results)] = [r.status for r in results]
+        rank_status[q, :len(results)] = [r.status for r in results]
         times[q] = sum(r.time_ms for r in results)
         for status, n in status_counts(results).items():
             counts[status] = counts.get(status, 0) + n
     return {'inliers': inliers, 'verified': verified, 'frame_offset': offsets,
-            'status': status, 'time_ms': times, 'statuses': counts}
+            'status': rank_status, 'time_ms': times, 'statuses': counts}
 
 
 def sequence_paths(results: dict) -> tuple[np.ndarray, np.ndarray]:

@@ -16,12 +16,10 @@ from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.pipeline.window_result import Result, VerificationSummary
 from vdna_pr_ros.verification import (
-    FeatureExtractor, Intrinsics, LocalFeatures, MapFrames, MapPairs, QueryFrames, rerank,
-    Verifier)
+    EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames,
+    MapPairs, QueryFrames, rerank, Verifier)
 
 LOG = logging.getLogger(__name__)
-#: Extractor settings a map's stored features fix.
-EXTRACTOR_KEYS = ('features', 'max_features', 'max_side', 'min_side')
 
 
 def map_verify_config(verify: VerifyConfig, db: MapDatabase | None,
@@ -33,14 +31,13 @@ def map_verify_config(verify: VerifyConfig, db: MapDatabase | None,
             LOG.warning('map %s holds no local features: its entries cannot be verified '
                         '("not_available"); rebuild it with vdna-pr-map', where)
         return verify
-    stored = {k: store.info[k] for k in ('kind', 'max_features', 'max_side', 'min_side')}
-    mine = FeatureExtractor.from_config(verify).describe()
-    if all(mine[k] == v for k, v in stored.items()):
+    stored = extractor_settings(store.info)
+    mine = extractor_settings(FeatureExtractor.from_config(verify).describe())
+    if mine == stored:
         return verify
-    LOG.info("verify: using the map's local feature settings %s", stored)
-    return dataclasses.replace(verify, features=stored['kind'],
-                               max_features=stored['max_features'],
-                               max_side=stored['max_side'], min_side=stored['min_side'])
+    LOG.info("verify: using the map's local feature settings %s",
+             {k: v for k, v in stored.items() if v != mine[k]})
+    return dataclasses.replace(verify, **stored)
 
 
 class LiveVerification:

@@ -14,7 +14,8 @@ from vdna_pr_ros.maps.local_features import LocalFeatures
 from vdna_pr_ros.verification.dense import (
     calibrate_min_inliers, dense_evidence, dense_features, dense_features_batch, DenseEvidence,
     DenseFeatures, DenseParams, verify_dense)
-from vdna_pr_ros.verification.features import FeatureExtractor, KINDS
+from vdna_pr_ros.verification.features import (
+    EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, KINDS)
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, STATUSES, VERIFIED, verify_pair)
@@ -26,7 +27,8 @@ from vdna_pr_ros.verification.window import (
 
 __all__ = [
     'calibrate_min_inliers', 'claimed_frames', 'dense_evidence', 'dense_features',
-    'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'FeatureCache',
+    'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'EXTRACTOR_KEYS',
+    'extractor_settings', 'FeatureCache',
     'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',
     'LocalFeatures', 'map_claim_frames', 'MapFrames', 'MapPairs',
     'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult', 'path_frames',

@@ -36,6 +36,19 @@ def check_kind(kind: str) -> str:
     return kind
 
 
+#: Extractor settings a map's stored features fix, with the value a map that does not record
+#: one was made with (the image-side options came later and are recorded only when on).
+EXTRACTOR_KEYS = {'features': None, 'max_features': None, 'max_side': None, 'min_side': None,
+                  'clahe': False, 'clahe_clip': 2.0, 'clahe_tiles': 8, 'upsample_to': 0,
+                  'rootsift': False}
+
+
+def extractor_settings(info: dict) -> dict:
+    """Return the VerifyConfig extractor fields a map's local-feature record describes."""
+    named = {**info, 'features': info['kind']}
+    return {k: named.get(k, default) for k, default in EXTRACTOR_KEYS.items()}
+
+
 class FeatureExtractor:
     """Detect and describe up to ``max_features`` keypoints of an RGB image."""
 
@@ -45,8 +58,7 @@ class FeatureExtractor:
         """
         Create the OpenCV detector; images with a side below ``min_side`` get no features.
 
-        ``min_side`` is checked after upsampling (``upsample_to``), so a small frame upsampled
-        to at least ``min_side`` becomes verifiable.
+        ``min_side`` is checked on the frame before any upsampling (``upsample_to``).
         """
         self.kind = check_kind(kind)
         if max_features < 1 or max_side < 1 or min_side < 1:
@@ -98,8 +110,13 @@ class FeatureExtractor:
         return max(1.0, min(self.upsample_to / short, self.max_side / max(width, height)))
 
     def verifiable(self, width: int, height: int) -> bool:
-        """Whether an image of this size is large enough for local features (after upsampling)."""
-        return min(width, height) * self.upsample_scale(width, height) >= self.min_side - 1e-9
+        """
+        Whether an image of this size is large enough for local features.
+
+        Judged on the frame as it comes: upsampling lets the detector find the corners a
+        small frame has, it cannot add structure a 64x32 frame never held.
+        """
+        return min(width, height) >= self.min_side
 
     def extract(self, rgb: np.ndarray) -> LocalFeatures:
         """Return the features of an HxWx3 uint8 RGB (or HxW grey) image (none if too small)."""
