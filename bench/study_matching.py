@@ -108,7 +108,7 @@ def score(dist, idx, length, speeds, tol, cfg: MatchingConfig, n_map: int) -> di
         res = matcher.step(idx[i], dist[i], n_map)
         m = min(5, res.entries.size)
         top[i, :m] = res.entries[:m]
-        dec = acceptor.step(res)
+        dec = acceptor.step(res, n_map)
         best[i], ratio[i], agree[i] = dec.score, dec.ratio, dec.consistency
     ok = np.abs(top - np.arange(n)[:, None]) <= tol
     ok &= top >= 0

@@ -362,3 +362,14 @@ def test_adaptive_depth_closes_a_revisit_that_began_inside_the_sequence():
     assert ratio_test(adaptive, 10) < 0.6
     with pytest.raises(ConfigError, match='min_steps'):
         SequenceMatcher(25, min_steps=0)
+
+
+def test_nothing_is_accepted_while_too_few_entries_are_searchable():
+    # an online map's first entries: the best has no competitor outside its neighbourhood
+    acceptor = Acceptor(1.0, 1.0, neighbourhood=3)
+    res = SequenceResult(np.array([2, 0]), np.array([0.1, 0.9]), np.array([0.1, 0.9]),
+                         np.ones(2), 1)
+    assert acceptor.min_searchable() == 8
+    assert not acceptor.step(res, searchable=7).accepted
+    assert acceptor.step(res, searchable=8).accepted
+    assert acceptor.step(res).accepted  # offline: the whole map is searchable

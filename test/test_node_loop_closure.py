@@ -15,8 +15,10 @@ def test_one_walk_twice_reports_revisits_not_recent_past(tmp_path, monkeypatch):
                             accept_distance=1e-4, top_k=5)
     # every revisit must be reported from its first window on: single windows, no k-of-m
     # (a sequence of D windows needs about D / 2 windows on the revisited path to switch)
+    # (a 30-frame walk: a 2-entry neighbourhood leaves the ratio test competitors from the
+    # revisit's first window on, when 19 entries are searchable)
     overrides.update({'matching.sequence_length': 1, 'matching.agree_k': 1,
-                      'matching.agree_m': 1})
+                      'matching.agree_m': 1, 'matching.neighbourhood': 2})
     # The second pass continues the clock: frame i is seen again at stamp (N + i) * PERIOD.
     msgs = image_msgs(walk + walk)
     with RunningNode(tmp_path, monkeypatch, overrides) as node:

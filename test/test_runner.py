@@ -29,7 +29,8 @@ def online_config(calibration, **node):
     return config_from_dict({
         'backbone': {'kind': 'tiny-random'},
         'vdna': {'calibration': str(calibration), 'bins': 24, 'seq_len': L},
-        'matching': {'sequence_length': 1, 'agree_k': 1, 'agree_m': 1},
+        # a 24-frame walk: a neighbourhood of 2 entries leaves the ratio test competitors
+        'matching': {'sequence_length': 1, 'agree_k': 1, 'agree_m': 1, 'neighbourhood': 2},
         'verify': {'enabled': False},
         'node': {'online': True, 'exclude_recent_s': 3.0, 'accept_distance': 1e-4,
                  'top_k': 5, **node}})

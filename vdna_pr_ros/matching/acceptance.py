@@ -13,6 +13,10 @@ A loop closure that is wrong corrupts a SLAM graph, so the best candidate of a q
   lie on a path the current best continues: an earlier best ``j`` windows back at entry
   ``e`` agrees when the current best is within ``[e + speed_min * j, e + speed_max * j]``,
   widened by ``neighbourhood``.
+
+A ratio test needs competitors: while fewer than ``2 * neighbourhood + 2`` entries are
+searchable (an online map's first minutes, most of it still in its excluded recent part) no
+entry can lie outside the best's neighbourhood on both sides, so nothing is accepted.
 """
 
 from __future__ import annotations
@@ -86,8 +90,12 @@ class Acceptor:
         hi = past + self.speed_max * lag + self.neighbourhood
         return 1 + int(np.count_nonzero((entry >= lo) & (entry <= hi)))
 
-    def step(self, result: SequenceResult) -> Decision:
-        """Decide on the best candidate of ``result`` (best first)."""
+    def min_searchable(self) -> int:
+        """Return the fewest searchable entries a meaningful ratio test needs."""
+        return 2 * self.neighbourhood + 2
+
+    def step(self, result: SequenceResult, searchable: int | None = None) -> Decision:
+        """Decide on the best candidate of ``result`` (best first) among ``searchable``."""
         self._t += 1
         if not result.entries.size:
             return Decision(False, 1.0, 1.0, 0)
@@ -96,5 +104,6 @@ class Acceptor:
         consistency = self.agreement(entry)
         self._recent.appendleft((self._t, entry))
         accepted = (score <= self.accept_score and ratio <= self.accept_ratio
-                    and consistency >= self.agree_k)
+                    and consistency >= self.agree_k
+                    and (searchable is None or searchable >= self.min_searchable()))
         return Decision(bool(accepted), score, ratio, consistency)

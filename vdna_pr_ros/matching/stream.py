@@ -115,7 +115,7 @@ class MatchingStream:
         dist, idx = search(normalised, self.cfg.shortlist)
         result = self.sequence.step(np.asarray(idx).reshape(-1), np.asarray(dist).reshape(-1),
                                     limit)
-        return StreamMatch(result, self.acceptor.step(result))
+        return StreamMatch(result, self.acceptor.step(result, limit))
 
     def step(self, descriptor: np.ndarray, search: Search, limit: int) -> StreamMatch:
         """Normalise, then :meth:`match`."""
