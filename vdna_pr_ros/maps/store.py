@@ -7,10 +7,12 @@ Two backends, chosen by URI (:func:`open_store`):
     :class:`FileStore`: today's map file (:class:`~vdna_pr_ros.maps.map_db.MapDatabase`, FAISS
     search in process); :meth:`MapStore.flush` writes it atomically. One process owns it.
 ``milvus:PATH.db`` / ``milvus:http://HOST:PORT`` (``#collection`` optional)
-    :class:`MilvusStore`: a Milvus collection through pymilvus. A ``.db`` path is the embedded
-    engine (milvus-lite, in process); an ``http`` URI is a server: ``milvus-lite server`` on one
-    machine (what the two-robot test runs on localhost), or a Milvus standalone/cluster for a
-    fleet, with the same code. Several processes may write to a server at once.
+    ``MilvusStore`` (:mod:`vdna_pr_ros.maps.milvus_store`): a Milvus collection through
+    pymilvus. A ``.db`` path is the embedded engine (milvus-lite, in process; one process at a
+    time); an ``http`` URI is a server: ``milvus-lite server`` on one machine (what the
+    two-robot test runs on localhost), or a Milvus standalone/cluster for a fleet, with the
+    same code. Several processes may write to a server at once. Either is reopened by later
+    sessions (its entries stay searchable).
 
 Every entry carries the robot and session that recorded it, the stamps of its window and its
 pose; :class:`StoreFilter` restricts a search by them (e.g. only other robots, or not this
@@ -124,6 +126,10 @@ class MapStore(ABC):
     def __len__(self) -> int:
         """Return the number of entries."""
 
+    def begin_session(self, robot: str, session: str, map_id: str = '') -> list[dict]:
+        """Record this session in the store; return the robot's earlier session records."""
+        return []
+
     def flush(self) -> None:
         """Make written entries durable (and visible to other clients)."""
 
@@ -212,118 +218,6 @@ def milvus_filter(where: StoreFilter | None) -> str:
     return ' and '.join(f'({t})' for t in terms)
 
 
-class MilvusStore(MapStore):
-    """A Milvus collection (embedded milvus-lite file, or a server by URI)."""
-
-    #: Milvus' L2 metric returns squared distances; FLAT keeps the file backend's exactness.
-    INDEX = {'index_type': 'FLAT', 'metric_type': 'L2'}
-
-    def __init__(self, uri: str, collection: str, record: dict,
-                 projection: CompactProjection | None) -> None:
-        """Connect, create the collection on first use, check the stored settings."""
-        super().__init__(record['dim'], record['seq_len'], projection)
-        try:
-            from pymilvus import MilvusClient
-        except ImportError as err:
-            raise ConfigError(f'map store {uri!r} needs pymilvus (pip install -r '
-                              f'requirements.txt): {err}') from err
-        self.uri, self.collection = uri, collection
-        try:
-            self.client = MilvusClient(uri=uri)
-        except Exception as err:  # pymilvus raises its own hierarchy and grpc errors
-            raise ConfigError(f'cannot open the Milvus map store {uri!r} '
-                              f'({type(err).__name__}: {err}); is the server running?') from err
-        self._ensure(record)
-
-    def _ensure(self, record: dict) -> None:
-        meta = f'{self.collection}_meta'
-        if not self.client.has_collection(self.collection):
-            self._create(record)
-        rows = self.client.query(meta, filter='key == "record"', output_fields=['value'],
-                                 consistency_level='Strong')
-        if rows:
-            check_record(json.loads(rows[0]['value']), record,
-                         f'Milvus collection {self.collection!r} at {self.uri}')
-        else:
-            self.client.insert(meta, [{'key': 'record', 'value': json.dumps(record),
-                                       'v': [0.0, 0.0]}])
-
-    def _create(self, record: dict) -> None:
-        from pymilvus import DataType, MilvusClient
-
-        schema = MilvusClient.create_schema(auto_id=True)
-        schema.add_field('id', DataType.INT64, is_primary=True)
-        schema.add_field('vec', DataType.FLOAT_VECTOR, dim=record['dim'])
-        for name in ('robot', 'session', 'source'):
-            schema.add_field(name, DataType.VARCHAR, max_length=512)
-        schema.add_field('stamp_ns', DataType.INT64)
-        schema.add_field('stamps', DataType.ARRAY, element_type=DataType.INT64,
-                         max_capacity=record['seq_len'])
-        schema.add_field('pose', DataType.ARRAY, element_type=DataType.DOUBLE, max_capacity=7)
-        index = self.client.prepare_index_params()
-        index.add_index('vec', **self.INDEX)
-        meta = MilvusClient.create_schema(auto_id=False)
-        meta.add_field('key', DataType.VARCHAR, is_primary=True, max_length=64)
-        meta.add_field('value', DataType.VARCHAR, max_length=65535)
-        meta.add_field('v', DataType.FLOAT_VECTOR, dim=2)  # Milvus needs a vector field
-        meta_index = self.client.prepare_index_params()
-        meta_index.add_index('v', **self.INDEX)
-        try:
-            self.client.create_collection(self.collection, schema=schema, index_params=index)
-            self.client.create_collection(f'{self.collection}_meta', schema=meta,
-                                          index_params=meta_index)
-        except Exception as err:  # another client created it first: fine if it now exists
-            if not self.client.has_collection(f'{self.collection}_meta'):
-                raise ConfigError(f'cannot create the Milvus collection {self.collection!r} '
-                                  f'({type(err).__name__}: {err})') from err
-
-    def add(self, descriptors, stamps_ns, *, robot, session, poses=None, source=''):
-        """Insert rows (see MapStore.add); the engine assigns the ids."""
-        x = self.prepare(descriptors, 'store descriptors')
-        stamps = self._stamps(stamps_ns, len(x))
-        pose = np.full((len(x), 7), np.nan) if poses is None else np.asarray(poses, np.float64)
-        rows = [{'vec': v, 'robot': str(robot), 'session': str(session), 'source': str(source),
-                 'stamp_ns': int(s[-1]), 'stamps': [int(t) for t in s],
-                 'pose': [float(p) for p in pr] if np.isfinite(pr[:3]).all() else []}
-                for v, s, pr in zip(x, stamps, pose)]
-        result = self.client.insert(self.collection, rows)
-        return [int(i) for i in result['ids']]
-
-    def search(self, queries, k, where=None):
-        """Search on the engine, filtered by an expression (see MapStore.search)."""
-        q = self.prepare(queries, 'queries')
-        found = self.client.search(
-            self.collection, data=list(q), limit=int(k),
-            filter=milvus_filter(where), anns_field='vec',
-            output_fields=['robot', 'session', 'stamp_ns', 'pose'],
-            search_params={'metric_type': 'L2'}, consistency_level='Strong')
-        out = []
-        for hits in found:
-            row = []
-            for hit in hits:
-                ent = hit['entity']
-                pose = tuple(float(v) for v in ent['pose']) if ent.get('pose') else None
-                row.append(Hit(int(hit['id']), float(np.sqrt(max(hit['distance'], 0.0))),
-                               ent['robot'], ent['session'], int(ent['stamp_ns']), pose))
-            out.append(row)
-        return out
-
-    def __len__(self) -> int:
-        """Return the number of entries (a strongly consistent count)."""
-        rows = self.client.query(self.collection, filter='', output_fields=['count(*)'],
-                                 consistency_level='Strong')
-        return int(rows[0]['count(*)'])
-
-    def flush(self) -> None:
-        """Seal the written rows into indexed segments."""
-        self.client.flush(self.collection)
-
-    def close(self) -> None:
-        """Flush and disconnect."""
-        self.flush()
-        self.client.close()
-
-
 def parse_uri(uri: str) -> tuple[str, str, str]:
     """``(scheme, location, collection)`` of a store URI; plain paths are files."""
     scheme, sep, rest = uri.partition(':')
@@ -359,4 +253,6 @@ def open_store(uri: str, *, dim: int, seq_len: int, descriptor_config: dict,
             db = MapDatabase(dim, seq_len, descriptor_config, projection=projection,
                              notes='map store')
         return FileStore(path, db)
+    from vdna_pr_ros.maps.milvus_store import MilvusStore  # pymilvus only when asked for
+
     return MilvusStore(location, collection, record, projection)

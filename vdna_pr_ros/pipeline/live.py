@@ -146,7 +146,8 @@ class LivePipeline:
         node = self.cfg.node
         return StoreLink(node.map_store, dim=dim, seq_len=self.cfg.vdna.seq_len, record=record,
                          compat=compat_subset(record), projection=projection,
-                         robot=node.robot_id, session=node.session_id)
+                         robot=node.robot_id, session=node.session_id,
+                         map_id=self.map.map_id)
 
     def _describer(self, max_gap_ns: int = 0):
         """Return a describer of this method (incremental unless node.incremental_window off)."""

@@ -28,14 +28,21 @@ class StoreLink:
     """A MapStore plus this node's robot/session and its filters."""
 
     def __init__(self, uri: str, *, dim: int, seq_len: int, record: dict, compat: dict,
-                 projection: CompactProjection | None, robot: str, session: str = '') -> None:
-        """Open (or create) the store; fails if it holds other descriptor settings."""
+                 projection: CompactProjection | None, robot: str, session: str = '',
+                 map_id: str = '') -> None:
+        """Open (or create) the store and record this session; fails on other settings."""
         self.uri, self.robot = uri, robot or 'robot'
         now = datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%dT%H%M%SZ')
         self.session = session or f'{self.robot}@{now}'
         self.store: MapStore = open_store(uri, dim=dim, seq_len=seq_len,
                                           descriptor_config=record, compat=compat,
                                           projection=projection)
+        earlier = self.store.begin_session(self.robot, self.session, map_id)
+        if earlier:
+            maps = sorted({s.get('map_id', '') for s in earlier} - {''})
+            LOG.info('map store %s: robot %r resumes after %d earlier session(s) (last %r, '
+                     'map id(s) %s); their entries stay searchable', uri, self.robot,
+                     len(earlier), earlier[-1].get('session'), maps or 'none')
         self.added = 0
         self._size, self._size_at = len(self.store), time.monotonic()
         LOG.info('map store %s: %d entries; this node writes as robot %r, session %r', uri,
