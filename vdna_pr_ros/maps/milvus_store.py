@@ -34,9 +34,10 @@ LOG = logging.getLogger(__name__)
 #: Seconds a client waits for another one that is creating / indexing / loading a collection.
 READY_WAIT_S = 60.0
 #: Third-party loggers whose start-up noise says nothing to the user (their errors are
-#: re-raised here as one line): milvus-lite logs a refused lock with a traceback; grpc logs
-#: every call the embedded server does not implement.
-QUIET_LOGGERS = ('milvus_lite.server_manager', 'grpc._server')
+#: re-raised here as one line): milvus-lite logs a refused lock with a traceback, grpc every
+#: call the embedded server does not implement, pymilvus every failed call (with a traceback)
+#: before raising it, e.g. the "already exists" of a create that another client won.
+QUIET_LOGGERS = ('milvus_lite.server_manager', 'grpc._server', 'pymilvus.decorators')
 
 
 class StoreLockedError(ConfigError):
