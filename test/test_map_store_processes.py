@@ -13,10 +13,10 @@ import subprocess
 from milvus_support import MilvusServer, worker, worker_env
 import numpy as np
 import pytest
+from store_worker import DIM, L, open_
 
 from vdna_pr_ros.maps.milvus_store import MilvusStore, StoreLockedError
 from vdna_pr_ros.maps.store import parse_uri
-from store_worker import DIM, L, open_  # noqa: I100 (the worker module beside this file)
 
 
 def run_worker(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
