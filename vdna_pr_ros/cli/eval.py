@@ -143,7 +143,7 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
         raise ConfigError(f'--calibration {args.calibration!r} conflicts with --map '
                           f'{args.map!r}, which carries its own calibration; drop it')
     given = _given(args)
-    cfg = merge_with_map(cfg, db, given, MAP_OPTIONS, f'--map {args.map!r}')
+    cfg = merge_with_map(cfg, db, given, MAP_OPTIONS, f'--map {args.map!r}', args.map)
     # the map's calibration, whatever a config file names: its descriptors were binned so
     cfg = dataclasses.replace(cfg, vdna=dataclasses.replace(cfg.vdna, calibration=''))
     parts = assemble(cfg, map_db=db, needed_by='a saved map')

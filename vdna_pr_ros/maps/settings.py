@@ -6,6 +6,8 @@ it takes every field the user did not set from the map, field by field (setting
 ``backbone.threads`` keeps the map's model), applies the purely runtime ones the user set
 (threads, batch size), and refuses any other field the user set to a value that differs from
 the map's, naming both values: descriptors computed otherwise would not be comparable.
+The model is the exception: a map knows it by name and content hash, not by path
+(:mod:`vdna_pr_ros.maps.model_search`), so other weights paths of the same model are accepted.
 """
 
 from __future__ import annotations
@@ -17,12 +19,13 @@ from typing import Callable
 from vdna_pr_ros.config import BackboneConfig, Config, DescriptorConfig
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.maps.model_search import check_model, locate_model
 
 LOG = logging.getLogger(__name__)
 #: Fields that change how fast descriptors are computed, never their values.
 RUNTIME_FIELDS = frozenset({'backbone.threads', 'backbone.batch_size'})
-#: Fields checked elsewhere by content (a checkpoint path may move; its id must match).
-CHECKED_BY_ID = frozenset({'descriptor.checkpoint'})
+#: Fields checked by content, not path (a checkpoint or model may move; its id must match).
+CHECKED_BY_ID = frozenset({'descriptor.checkpoint', 'backbone.weights'})
 
 
 def _merge_section(section: str, user: object, stored: object, is_set: Callable[[str], bool],
@@ -38,13 +41,26 @@ def _merge_section(section: str, user: object, stored: object, is_set: Callable[
     return dataclasses.replace(user, **changes)
 
 
+def _model_here(backbone: BackboneConfig, record: dict, user_set: bool,
+                map_path: str | None, where: str) -> BackboneConfig:
+    """Check the user's model against the map's, or find the map's model on this machine."""
+    backbone_id = str(record.get('backbone_id', ''))
+    if user_set:
+        check_model(backbone.weights, backbone_id, where)
+        return backbone
+    found = locate_model(backbone.weights, backbone_id, map_path, where)
+    return dataclasses.replace(backbone, weights=found)
+
+
 def merge_with_map(cfg: Config, db: MapDatabase, explicit: set[str] | None = None,
-                   names: dict[str, str] | None = None, where: str = 'the map') -> Config:
+                   names: dict[str, str] | None = None, where: str = 'the map',
+                   map_path: str | None = None) -> Config:
     """
     Return ``cfg`` with the map's backbone, descriptor, bins (and L when unset) filled in.
 
     ``explicit``: the ``section.field`` keys the user set (None: every field that differs
     from the schema default). ``names`` shows a key as the user wrote it (``--bins``).
+    ``map_path`` (the map file) is where the search for its model starts.
     Raises ConfigError listing every conflicting field with both values.
     """
     record = db.descriptor_config
@@ -81,6 +97,9 @@ def merge_with_map(cfg: Config, db: MapDatabase, explicit: set[str] | None = Non
         raise ConfigError(
             f'settings conflict with {where}, which was built otherwise: {text}. Leave them '
             "unset to use the map's, or rebuild the map with them")
+    if 'backbone' in changes:
+        changes['backbone'] = _model_here(changes['backbone'], record,
+                                          is_set('backbone.weights'), map_path, where)
     for section in ('backbone', 'descriptor'):
         if section in changes and changes[section] != getattr(cfg, section):
             LOG.info("%s: using the map's settings %s", section, changes[section])

@@ -52,7 +52,8 @@ THUMB = (160, 120)
 
 def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
     """Fill the fields left at their defaults with the map's; refuse conflicting ones."""
-    return merge_with_map(cfg, stored.db, where=f'map file {stored.path!r}')
+    return merge_with_map(cfg, stored.db, where=f'map file {stored.path!r}',
+                          map_path=stored.path)
 
 
 def build_matching(cfg: Config, stored: LiveMap | None) -> MatchingStream:
