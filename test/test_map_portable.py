@@ -2,7 +2,8 @@
 Maps travel: a map names its model by file name and content hash, not by the path it was built at.
 
 Built with the real MobileNetV2 at one path, the map is used with a copy at another path (given,
-or found by the documented search), and refused in one line for a different model.
+or found by the documented search), and refused in one line for a different model; by the
+tools (vdna-pr-eval) and by the node.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from pathlib import Path
 import shutil
 
 from conftest import require_shared
+import cv2
+from node_support import image_msgs, new_domain, run_node_until_exit, RunningNode
 import pytest
 
 from vdna_pr_ros.cli import eval as eval_cli
@@ -117,3 +120,30 @@ def test_different_model_is_refused_in_one_line(built, capsys):
     assert evaluate(built, '--backbone', f'onnx:{renamed}') == 1
     err = capsys.readouterr().err
     assert err.count('\n') == 1 and f'name the file {NAME}' in err
+
+
+def node_frames(images: Path) -> list:
+    """Return the map's frames as rgb8 image messages, 250 ms apart."""
+    files = sorted(images.iterdir())
+    return image_msgs([cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files])
+
+
+def test_node_uses_a_copy_at_another_path_and_refuses_another_model(built, tmp_path,
+                                                                    monkeypatch):
+    """The node runs the map with the moved model (given, or found) and refuses another."""
+    base = {'node.map_path': str(built['map']), 'node.qos': 'reliable'}
+    with RunningNode(tmp_path, monkeypatch,
+                     {**base, 'backbone.weights': str(built['moved'])}) as node:
+        node.client.play(node_frames(built['images']), rate_hz=10, lockstep_after=2)
+        assert node.client.wait_for_docs(len(FRAMES) - 1, timeout=120), node.log()
+        doc = node.client.docs[-1]
+        assert doc['candidates'] and doc['candidates'][0]['distance'] < 1e-3, doc
+    monkeypatch.setenv(MODEL_PATH_ENV, str(built['moved'].parent))
+    with RunningNode(tmp_path, monkeypatch, base) as node:
+        assert f'using {built["moved"]} (same name and hash)' in node.log()
+    other = other_model(built['moved'], built['root'] / 'node-other' / NAME)
+    code, log = run_node_until_exit({**base, 'backbone.weights': str(other)}, new_domain(),
+                                    tmp_path / 'refused.log')
+    errors = [line for line in log.splitlines() if 'error' in line.lower()]
+    assert code == 2 and len(errors) == 1 and 'is another model than the one' in errors[0], log
+    assert 'Traceback' not in log
