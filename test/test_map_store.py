@@ -9,9 +9,8 @@ import pytest
 
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.compact import fit_projection
-from vdna_pr_ros.maps.milvus_store import MilvusStore
-from vdna_pr_ros.maps.store import (
-    FileStore, milvus_filter, open_store, parse_uri, StoreFilter)
+from vdna_pr_ros.maps.milvus_store import milvus_filter, MilvusStore
+from vdna_pr_ros.maps.store import FileStore, open_store, parse_uri, StoreFilter
 
 DIM, L = 16, 3
 CONFIG = {'method': 'vdna-quantile', 'backbone_id': 'tiny:1', 'seq_len': L, 'bins': 20}

@@ -22,13 +22,13 @@ import logging
 import os
 import socket
 import time
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
 from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.compact import CompactProjection
-from vdna_pr_ros.maps.store import check_record, Hit, MapStore, milvus_filter
+from vdna_pr_ros.maps.store_base import check_record, Hit, MapStore, StoreFilter
 
 LOG = logging.getLogger(__name__)
 #: Seconds a client waits for another one that is creating / indexing / loading a collection.
@@ -112,6 +112,27 @@ def record_digest(record: dict) -> str:
 
 def _one_line(err: BaseException) -> str:
     return ' '.join(f'{type(err).__name__}: {err}'.split())
+
+
+def _string_list(values: Sequence[str]) -> str:
+    return '[' + ', '.join(json.dumps(str(v)) for v in values) + ']'
+
+
+def milvus_filter(where: StoreFilter | None) -> str:
+    """Return the Milvus boolean expression of a filter ('' = everything)."""
+    if where is None:
+        return ''
+    terms = []
+    if where.only_robots:
+        terms.append(f'robot in {_string_list(where.only_robots)}')
+    if where.exclude_robots:
+        terms.append(f'robot not in {_string_list(where.exclude_robots)}')
+    if where.only_sessions:
+        terms.append(f'session in {_string_list(where.only_sessions)}')
+    if where.recent_robot and where.newest_ns is not None:
+        terms.append(f'not (robot == {json.dumps(where.recent_robot)} and '
+                     f'stamp_ns > {int(where.newest_ns)})')
+    return ' and '.join(f'({t})' for t in terms)
 
 
 class MilvusStore(MapStore):
