@@ -144,3 +144,21 @@ def test_uri_parsing_and_filter_expression():
     expr = milvus_filter(StoreFilter(exclude_robots=('r"1',), recent_robot='r2', newest_ns=5))
     assert expr == '(robot not in ["r\\"1"]) and (not (robot == "r2" and stamp_ns > 5))'
     assert FileStore.__mro__[1] is MilvusStore.__mro__[1]
+
+
+def test_session_records_are_checked_on_reopen(tmp_path: Path):
+    """Sessions are recorded; a robot's earlier ones come back; a reused name is refused."""
+    uri = f'milvus:{tmp_path / "fleet.db"}'
+    store = open_(uri)
+    assert store.begin_session('r1', 'r1@1', 'map-a') == []
+    store.close()
+    again = open_(uri)
+    earlier = again.begin_session('r1', 'r1@2', 'map-b')
+    assert [(s['robot'], s['session'], s['map_id']) for s in earlier] == [('r1', 'r1@1', 'map-a')]
+    assert again.begin_session('r2', 'r2@1') == []  # another robot: not its sessions
+    with pytest.raises(IncompatibleArtefactError, match="session 'r1@1' was recorded by robot "
+                                                        "'r1', not 'r2'"):
+        again.begin_session('r2', 'r1@1')
+    assert [s['session'] for s in again.sessions()] == ['r1@1', 'r1@2', 'r2@1']
+    again.close()
+    assert open_(str(tmp_path / 'map.pt')).begin_session('r1', 'x') == []  # files keep none
