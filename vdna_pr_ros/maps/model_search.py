@@ -91,14 +91,15 @@ def locate_model(recorded: str, backbone_id: str, map_path: str | Path | None,
     """
     Return where the map's model is here: the recorded path, or a match found by name + hash.
 
-    Weights that name no file (a seed, a hub id) are returned as recorded.
+    Weights of other kinds that name no absolute path (a seed, a hub id) are returned as
+    recorded.
     """
-    if not recorded or (os.sep not in recorded and '.' not in recorded):
-        return recorded
     ident = onnx_identity(backbone_id)
     first = Path(recorded).expanduser()
-    if _matches(first, ident):
+    if not recorded or _matches(first, ident):
         return recorded
+    if ident is None and not first.is_absolute():
+        return recorded  # a seed or a hub id: the backbone resolves (and reports) those
     dirs = search_dirs(map_path)
     for folder in dirs:
         candidate = folder / first.name
