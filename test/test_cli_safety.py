@@ -72,8 +72,7 @@ def test_eval_names_options_that_conflict_with_the_map(online_map, capsys):
     assert eval_cli.main(base + ['--bins', '16', '--backbone', 'onnx:other.onnx']) == 1
     err = capsys.readouterr().err
     assert "--backbone 'onnx' (map: 'tiny-random')" in err
-    # the weights path is no conflict: a map knows its model by name and hash (model_search)
-    assert "'other.onnx'" not in err and '--bins 16 (map: 24)' in err
+    assert "--backbone 'other.onnx' (map: '')" in err and '--bins 16 (map: 24)' in err
     assert eval_cli.main(base + ['--calibration', 'c.pt']) == 1
     assert 'carries its own calibration' in capsys.readouterr().err
     # runtime settings apply; --seq-len sets the queries' L (the map's windows stay L=3)

@@ -24,19 +24,23 @@ from vdna_pr_ros.maps.model_search import check_model, locate_model
 LOG = logging.getLogger(__name__)
 #: Fields that change how fast descriptors are computed, never their values.
 RUNTIME_FIELDS = frozenset({'backbone.threads', 'backbone.batch_size'})
-#: Fields checked by content, not path (a checkpoint or model may move; its id must match).
-CHECKED_BY_ID = frozenset({'descriptor.checkpoint', 'backbone.weights'})
+#: Fields checked by content, not path (a checkpoint may move; its id must match).
+CHECKED_BY_ID = frozenset({'descriptor.checkpoint'})
+#: Backbone kinds whose ``weights`` name a file or folder: checked by name and hash
+#: (model_search), not path. Other kinds' weights (a tiny-random seed) are values compared.
+MODEL_FILE_KINDS = frozenset({'onnx', 'dinov2'})
 
 
 def _merge_section(section: str, user: object, stored: object, is_set: Callable[[str], bool],
-                   conflicts: list[tuple[str, object, object]]) -> object:
+                   conflicts: list[tuple[str, object, object]],
+                   by_content: frozenset = CHECKED_BY_ID) -> object:
     changes = {}
     for f in dataclasses.fields(user):
         key = f'{section}.{f.name}'
         mine, theirs = getattr(user, f.name), getattr(stored, f.name)
         if not is_set(key):
             changes[f.name] = theirs
-        elif mine != theirs and key not in RUNTIME_FIELDS | CHECKED_BY_ID:
+        elif mine != theirs and key not in RUNTIME_FIELDS | by_content:
             conflicts.append((key, mine, theirs))
     return dataclasses.replace(user, **changes)
 
@@ -74,10 +78,11 @@ def merge_with_map(cfg: Config, db: MapDatabase, explicit: set[str] | None = Non
 
     conflicts: list[tuple[str, object, object]] = []
     changes = {}
+    model_file = record.get('backbone', {}).get('kind') in MODEL_FILE_KINDS
     if 'backbone' in record:
-        changes['backbone'] = _merge_section('backbone', cfg.backbone,
-                                             BackboneConfig(**record['backbone']), is_set,
-                                             conflicts)
+        changes['backbone'] = _merge_section(
+            'backbone', cfg.backbone, BackboneConfig(**record['backbone']), is_set, conflicts,
+            CHECKED_BY_ID | {'backbone.weights'} if model_file else CHECKED_BY_ID)
     if 'descriptor' in record:
         changes['descriptor'] = _merge_section('descriptor', cfg.descriptor,
                                                DescriptorConfig(**record['descriptor']),
@@ -97,7 +102,7 @@ def merge_with_map(cfg: Config, db: MapDatabase, explicit: set[str] | None = Non
         raise ConfigError(
             f'settings conflict with {where}, which was built otherwise: {text}. Leave them '
             "unset to use the map's, or rebuild the map with them")
-    if 'backbone' in changes:
+    if model_file and 'backbone' in changes:
         changes['backbone'] = _model_here(changes['backbone'], record,
                                           is_set('backbone.weights'), map_path, where)
     for section in ('backbone', 'descriptor'):
