@@ -52,7 +52,8 @@ THUMB = (160, 120)
 
 def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
     """Fill the fields left at their defaults with the map's; refuse conflicting ones."""
-    return merge_with_map(cfg, stored.db, where=f'map file {stored.path!r}')
+    return merge_with_map(cfg, stored.db, where=f'map file {stored.path!r}',
+                          map_path=stored.path)
 
 
 def build_matching(cfg: Config, stored: LiveMap | None) -> MatchingStream:
@@ -148,7 +149,8 @@ class LivePipeline:
         node = self.cfg.node
         return StoreLink(node.map_store, dim=dim, seq_len=self.cfg.vdna.seq_len, record=record,
                          compat=compat_subset(record), projection=projection,
-                         robot=node.robot_id, session=node.session_id)
+                         robot=node.robot_id, session=node.session_id,
+                         map_id=self.map.map_id)
 
     def _describer(self, max_gap_ns: int = 0):
         """Return a describer of this method (incremental unless node.incremental_window off)."""
