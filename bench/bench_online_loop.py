@@ -52,7 +52,7 @@ def calibration(path: Path, source: Path, backbone: str) -> Path:
 
 def score(outputs, n_ref: int, period: int, tol: int) -> dict:
     """Loop closures of the revisit windows: how many, how many right, the first one."""
-    rows = []
+    rows, wrong = [], []
     for out in outputs:
         k = (out.result.stamp_ns - T0) // period
         if k < n_ref + out.result.window_stamps.__len__() - 1:
@@ -63,18 +63,19 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
         right = best is not None and abs((best['stamp_ns'] - T0) // period - i) <= tol
         rows.append((i, closure.loop_closure, closure.accepted, right, str(closure.decided_by)))
         if closure.accepted and not right:
-            print(f'wrong accepted: revisit frame {i} -> map frame '
-                  f'{(best["stamp_ns"] - T0) // period}, closure {closure.loop_closure}, '
-                  f'inliers {(best.get("verification") or {}).get("inliers")}, ratio '
-                  f'{out.result.decision.ratio:.3f}, score {out.result.decision.score:.3f}, '
-                  f'speed {best["speed"]:.2f}')
+            wrong.append(f'  - revisit frame {i} -> map frame '
+                         f'{(best["stamp_ns"] - T0) // period}: loop closure '
+                         f'{closure.loop_closure}, inliers '
+                         f'{(best.get("verification") or {}).get("inliers")}, ratio '
+                         f'{out.result.decision.ratio:.3f}, path speed {best["speed"]:.2f}')
     i, closed, accepted, right, by = (np.array(c) for c in zip(*rows))
     first = int(i[closed].min()) if closed.any() else None
     return {'revisit_windows': len(rows), 'closures': int(closed.sum()),
             'correct_closures': int((closed & right).sum()),
             'accepted': int(accepted.sum()), 'accepted_wrong': int((accepted & ~right).sum()),
             'first_closure_frame': first, 'rank1_right': int(right.sum()),
-            'decided_by': {k: int(((by == k) & closed).sum()) for k in set(by[closed])}}
+            'decided_by': {k: int(((by == k) & closed).sum()) for k in set(by[closed])},
+            'wrong': wrong}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -117,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
              f'- loop closures: {res["closures"]} ({100 * res["closures"] / n:.1f} % of the '
              f'revisit windows), {res["correct_closures"]} correct; first at revisit frame '
              f'{res["first_closure_frame"]}; decided by {res["decided_by"]}',
-             f'- accepted: {res["accepted"]}, {res["accepted_wrong"]} of them wrong', '',
+             f'- accepted: {res["accepted"]}, {res["accepted_wrong"]} of them wrong (beyond '
+             f'+-{args.tolerance} frames)', *res['wrong'], '',
              f'Command: `python bench/bench_online_loop.py {" ".join(argv or sys.argv[1:])}`']
     print('\n'.join(lines))
     if args.out:

@@ -114,11 +114,13 @@ def closable(verification: dict, ratio: np.ndarray,
     Per query: whether its rank 1's verification lets it close a loop, and whether by fallback.
 
     Verified closes; not verifiable / not available closes when the ratio is within the
-    calibration's fallback threshold (:func:`vdna_pr_ros.matching.decision.decide`).
+    calibration's fallback threshold (:func:`vdna_pr_ros.matching.decision.decide`; None:
+    the defaults, those of a map with no calibration of its own).
     """
+    calibration = calibration or ClosureCalibration.of_map(None)
     status = np.asarray(verification['status'])[:, 0]
     fallback = np.isin(status, UNVERIFIABLE) & (
-        np.asarray(ratio, np.float64) <= (calibration.fallback_ratio if calibration else 0.0))
+        np.asarray(ratio, np.float64) <= calibration.fallback_ratio)
     return (status == 'verified') | fallback, fallback
 
 
@@ -142,7 +144,7 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
         'without_verification': _face(scored.accepted, **gate),
         'with_verification': _face(scored.loop_closures, min_inliers=int(min_inliers), **gate),
         'loop_closure_recall_at_99_precision': scored.loop_closures.at(0.99).recall,
-        'fallback_ratio': calibration.fallback_ratio if calibration else 0.0,
+        'fallback_ratio': (calibration or ClosureCalibration.of_map(None)).fallback_ratio,
         'closures_by_fallback': int(np.count_nonzero(by_fallback & accepted)),
         'queries': len(ranked), 'queries_with_positive': scored.accepted.point.with_positive,
         'verified_queries': int(np.count_nonzero(first_verified)),
