@@ -14,6 +14,7 @@ import hashlib
 import logging
 import os
 from pathlib import Path
+import pickle
 import re
 import tempfile
 import time
@@ -24,6 +25,7 @@ import numpy as np
 from vdna_pr_ros.errors import (
     ArtefactFormatError, IncompatibleArtefactError, OutputError, VdnaPrError)
 from vdna_pr_ros.memory.spill import ReleasingWriter
+from vdna_pr_ros.safe_load import load_error_text
 
 LOG = logging.getLogger(__name__)
 
@@ -177,9 +179,12 @@ def load_artefact(path: str | Path, kind: str, version: int,
 
     try:
         payload = torch.load(path, map_location='cpu', weights_only=True)
+    except pickle.UnpicklingError as err:  # a name outside tensors and plain values
+        raise ArtefactFormatError(
+            f'{str(path)!r} is not a readable {kind} file: {load_error_text(err)}') from None
     except Exception as err:  # torch raises many types for truncated/foreign files
         raise ArtefactFormatError(
-            f'{str(path)!r} is not a readable {kind} file ({type(err).__name__}: {err})') from err
+            f'{str(path)!r} is not a readable {kind} file ({load_error_text(err)})') from err
     if not isinstance(payload, dict) or 'meta' not in payload:
         raise ArtefactFormatError(f'{str(path)!r} is not a vdna_pr_ros artefact')
     meta = payload['meta']

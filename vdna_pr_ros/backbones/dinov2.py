@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from vdna_pr_ros.artefacts import atomic_path
 from vdna_pr_ros.backbones.base import Backbone, check_images
 from vdna_pr_ros.errors import BackboneError, ConfigError
+from vdna_pr_ros.safe_load import load_error_text
 
 logger = logging.getLogger(__name__)
 
@@ -251,8 +252,8 @@ def _read_official(path: Path) -> dict[str, torch.Tensor]:
             state = torch.load(path, map_location='cpu', weights_only=True)
     except Exception as err:  # torch/safetensors raise many unrelated types on bad bytes
         raise BackboneError(
-            f'{str(path)!r} cannot be read as a PyTorch checkpoint ({type(err).__name__}: '
-            f'{str(err)[:200]}); expected an official DINOv2 .pth (dinov2_vitb14_pretrain.pth) '
+            f'{str(path)!r} cannot be read as a PyTorch checkpoint ({load_error_text(err)}); '
+            'expected an official DINOv2 .pth (dinov2_vitb14_pretrain.pth) '
             'or a HuggingFace folder; ' + how_to_get_weights()) from err
     return _unwrap(state, path)
 

@@ -13,8 +13,8 @@ from vdna_pr_ros.cli.common import (add_config_options, add_source_options, add_
                                     source_from_args, verify_from_args)
 from vdna_pr_ros.cli.matching_options import add_matching_options, apply_matching_options
 from vdna_pr_ros.errors import ConfigError
-from vdna_pr_ros.evaluation import (format_table, RECALL_VALUES, window_ground_truth,
-                                    write_results_json)
+from vdna_pr_ros.evaluation import (format_table, gt_from_vprbench_npy, RECALL_VALUES,
+                                    window_ground_truth, write_results_json)
 from vdna_pr_ros.evaluation.evaluate import (evaluate_method, GroundTruthSpec, score_ranking,
                                              window_frames, write_plots)
 from vdna_pr_ros.evaluation.matched import (describe_matching, matched_ranking,
@@ -91,6 +91,8 @@ def command(args: argparse.Namespace) -> int:
     map_spec, query_spec = source_from_args(args, 'map'), source_from_args(args, 'query')
     gt_spec = GroundTruthSpec(args.tolerance_frames, args.radius_m, args.gt_npy, args.gt_csv,
                               args.window_gt)
+    if args.gt_npy:  # a foreign or crafted file is refused before the feature pass
+        gt_from_vprbench_npy(args.gt_npy, report=False)
     if args.map:
         if query_spec is None:
             raise ConfigError('--query-source is required with --map')

@@ -26,6 +26,7 @@ import warnings
 import numpy as np
 
 from vdna_pr_ros.errors import DatasetError
+from vdna_pr_ros.safe_load import load_error_text, load_npy, RefusedPickle
 
 LOG = logging.getLogger(__name__)
 
@@ -374,14 +375,17 @@ def gt_from_positions(query_xy: np.ndarray, map_xy: np.ndarray, radius_m: float,
 
 
 def _load_npy(path: Path) -> np.ndarray:
-    """Load a pickled object .npy or raise :class:`DatasetError`."""
+    """Load a pickled object .npy (numpy arrays, lists and numbers only) or raise."""
     if not path.is_file():
         raise DatasetError(f'ground truth file {str(path)!r} does not exist')
     try:
-        return np.load(path, allow_pickle=True)
+        return load_npy(path)
+    except RefusedPickle as err:
+        raise DatasetError(f'{str(path)!r}: {err}; a VPR-Bench ground truth holds only '
+                           'numpy arrays, lists and numbers') from None
     except Exception as err:  # numpy/pickle raise many types for foreign files
         raise DatasetError(f'{str(path)!r} is not a readable .npy ground truth file '
-                           f'({type(err).__name__}: {err})') from err
+                           f'({load_error_text(err)})') from err
 
 
 def _vprbench_row(row, index: int, path: Path) -> tuple[int, np.ndarray]:
