@@ -18,10 +18,11 @@ import cv2
 import numpy as np
 
 from vdna_pr_ros.errors import DecodeError
+from vdna_pr_ros.io.headers import declared_size
 
 #: Largest image (width * height) accepted by default; bigger ones are refused as 'huge'.
-#: PNG and JPEG sizes are read from their headers and refused before decoding; other
-#: containers are checked once decoded.
+#: PNG and JPEG sizes are read from their headers (and checked against the bytes that carry
+#: them, io/headers.py) and refused before decoding; other containers are checked once decoded.
 MAX_PIXELS = 50_000_000
 
 
@@ -259,48 +260,27 @@ def _normalise(img: np.ndarray | None, source: str, max_pixels: int,
     raise decode_error('depth', f'{_where(source)}unsupported channel count {channels}')
 
 
-_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
-#: JPEG start-of-frame markers (baseline, progressive, lossless, arithmetic): they carry the size.
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-
-
 def header_size(buf: np.ndarray) -> tuple[int, int] | None:
-    """
-    ``(width, height)`` read from a PNG or JPEG header without decoding, or None.
-
-    None for other containers or a header that cannot be read (the decoder then reports
-    it). Reading the header first lets a small file that would decode into a huge image be
-    refused before any pixel memory is allocated.
-    """
-    data = buf[:1 << 20].tobytes() if buf.size > 1 << 20 else buf.tobytes()
-    if data[:8] == _PNG_SIGNATURE and len(data) >= 24 and data[12:16] == b'IHDR':
-        return int.from_bytes(data[16:20], 'big'), int.from_bytes(data[20:24], 'big')
-    if data[:2] != b'\xff\xd8':
-        return None
-    pos = 2
-    while pos + 4 <= len(data):
-        if data[pos] != 0xFF:
-            return None
-        marker = data[pos + 1]
-        if marker == 0xFF:  # fill byte
-            pos += 1
-            continue
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
-            pos += 2
-            continue
-        length = int.from_bytes(data[pos + 2:pos + 4], 'big')
-        if marker in _JPEG_SOF and pos + 9 <= len(data):
-            return (int.from_bytes(data[pos + 7:pos + 9], 'big'),
-                    int.from_bytes(data[pos + 5:pos + 7], 'big'))
-        pos += 2 + length
-    return None
+    """``(width, height)`` a PNG or JPEG header announces (not decoded), or None."""
+    size = declared_size(buf)
+    return None if size is None else (size.width, size.height)
 
 
 def _imdecode(buf: np.ndarray, source: str, max_pixels: int, what: str) -> np.ndarray | None:
-    """Check the header's size against ``max_pixels``, then decode (IMREAD_UNCHANGED)."""
-    size = header_size(buf)
+    """
+    Check the header's size against ``max_pixels`` and the bytes, then decode it.
+
+    Both checks come before the decoder allocates the announced picture: a small file whose
+    header lies about its size is refused as 'corrupt' instead of filling ~150 MB.
+    """
+    size = declared_size(buf)
     if size is not None:
-        _check_pixels(size[0], size[1], max_pixels, source)
+        _check_pixels(size.width, size.height, max_pixels, source)
+        if not size.plausible:
+            raise decode_error('corrupt', (
+                f'{_where(source)}header announces {size.width}x{size.height} pixels but the '
+                f'file holds {size.coded} bytes of image data, fewer than the {size.needed} '
+                'that size needs (a lying or truncated header); refused before decoding'))
     try:
         return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     except cv2.error as err:
