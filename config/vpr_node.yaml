@@ -56,6 +56,10 @@
       publish_match_image: false
       # Seconds between /diagnostics messages. Range [0.01, 3600].
       diagnostics_period: 1.0
+      # Frames per second the camera publishes (0 = unknown: estimated from the stamps).
+      # Lost frames are counted from stamp gaps against it, and /diagnostics warns when
+      # frames arrive at below 90 % of it. Range [0, 10000].
+      expected_rate_hz: 0.0
       # Largest accepted image (width x height); bigger messages are rejected as 'huge'.
       # Range [1, 1e+09].
       max_image_pixels: 50000000

@@ -304,6 +304,10 @@ class NodeConfig:
     publish_match_image: bool = setting(False, dynamic=True)
     #: Seconds between /diagnostics messages.
     diagnostics_period: float = setting(1.0, between=(0.01, 3600.0), dynamic=True)
+    #: Frames per second the camera publishes (0 = unknown: estimated from the stamps). Lost
+    #: frames are counted from stamp gaps against it, and /diagnostics warns when frames
+    #: arrive at below 90 % of it.
+    expected_rate_hz: float = setting(0.0, between=(0.0, 10000.0), dynamic=True)
     #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.
     max_image_pixels: int = setting(50_000_000, between=(1, 1_000_000_000), dynamic=True)
     #: Map search (node and vdna-pr-eval --map): flat (exact), approx (IVF shortlist + exact

@@ -115,6 +115,14 @@ class RunnerStatus:
     window_resets: dict[str, int]
     camera_period_ms: float | None
     latency_ms: dict[str, float] = field(default_factory=dict)
+    #: Frames lost as told by stamp gaps and by the middleware (None: it does not report).
+    lost_by_stamps: int = 0
+    lost_by_middleware: int | None = None
+    #: ``node.expected_rate_hz`` (None: unknown) and the rate frames arrive at (stamp time).
+    expected_rate_hz: float | None = None
+    received_rate_hz: float | None = None
+    #: Whether frames arrive at well below the expected rate.
+    rate_shortfall: bool = False
 
     @property
     def rejected_messages(self) -> int:
@@ -123,16 +131,22 @@ class RunnerStatus:
 
     @property
     def level(self) -> str:
-        """``warn`` when frames were dropped, rejected or lost, else ``ok``."""
+        """``warn`` when frames were dropped, rejected, lost or arrive too slowly, else ``ok``."""
         problems = self.dropped_frames + self.rejected_messages + self.lost_frames
-        return 'warn' if problems else 'ok'
+        return 'warn' if problems or self.rate_shortfall else 'ok'
 
     @property
     def message(self) -> str:
         """One line for a diagnostics status."""
         return (f'{self.processed_rate_hz:.1f} Hz processed of {self.input_rate_hz:.1f} Hz '
                 f'in; {self.dropped_frames} dropped, {self.rejected_messages} rejected, '
-                f'{self.lost_frames} lost before arrival')
+                f'{self.lost_frames} lost before arrival' + self._shortfall())
+
+    def _shortfall(self) -> str:
+        if not self.rate_shortfall:
+            return ''
+        return (f'; frames arrive at {self.received_rate_hz:.2f} Hz, below the expected '
+                f'{self.expected_rate_hz:g} Hz')
 
     def values(self) -> dict[str, Any]:
         """Key/value pairs in the order ``/diagnostics`` has always listed them."""
@@ -147,7 +161,14 @@ class RunnerStatus:
         out['map_size'] = self.map_size
         out['adding_enabled'] = self.adding_enabled
         out.update({f'window_resets_{k}': v for k, v in self.window_resets.items()})
+        out['lost_by_stamps'] = self.lost_by_stamps
+        if self.lost_by_middleware is not None:
+            out['lost_by_middleware'] = self.lost_by_middleware
         if self.camera_period_ms:
             out['camera_period_ms'] = self.camera_period_ms
+        if self.expected_rate_hz:
+            out['expected_rate_hz'] = self.expected_rate_hz
+        if self.received_rate_hz is not None:
+            out['received_rate_hz'] = self.received_rate_hz
         out.update(self.latency_ms)
         return out

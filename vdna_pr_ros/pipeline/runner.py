@@ -91,7 +91,9 @@ class LiveRunner:
         A frame less than ``node.min_stamp_gap`` after the previous one is throttled.
         """
         self.stats.count('received')
-        if self.arrivals.observe(stamp_ns):
+        with self.stats.lock:  # status() reads the monitor from the diagnostics thread
+            missing = self.arrivals.observe(stamp_ns, self.cfg.node.expected_rate_hz)
+        if missing:
             self.log.warn('lost', 'frames are missing between arrivals (stamp gaps of several '
                           'camera periods): see lost_frames in /diagnostics')
         gap, last = self.cfg.node.min_stamp_gap, self._last_stamp
@@ -111,6 +113,14 @@ class LiveRunner:
         if self._slot.put(frame):
             self.log.warn('dropped', 'dropping frames: the pipeline is slower than the input; '
                           'it processes the newest frame (see dropped_frames in /diagnostics)')
+
+    def middleware_lost(self, change: int) -> None:
+        """Count frames the middleware reports lost (DDS sample-lost status) before arrival."""
+        with self.stats.lock:
+            self.arrivals.middleware_lost(change)
+        if change > 0:
+            self.log.warn('lost', 'the middleware reports camera messages lost before arrival: '
+                          'see lost_frames in /diagnostics')
 
     def reject(self, reason: str, text: str) -> None:
         """Count a message the face could not turn into a frame, and log it (rate-limited)."""
@@ -238,12 +248,21 @@ class LiveRunner:
             counts = (stats.received, stats.processed, stats.windows, self._slot.dropped,
                       stats.throttled, self.arrivals.lost, dict(stats.rejected), stats.added,
                       stats.verified, stats.verify_skipped)
+            self.arrivals.expect(self.cfg.node.expected_rate_hz)  # changed since a frame
+            arrivals, period = self._arrival_fields(), self.arrivals.period_ns
         with self._lock:
             size, adding = len(self.pipeline.map), self.pipeline.adding
             resets = self.pipeline.resets()
-        period = self.arrivals.period_ns
         return RunnerStatus(input_hz, processed_hz, *counts, size, adding, resets,
-                            period / 1e6 if period else None, stats.percentiles())
+                            period / 1e6 if period else None, stats.percentiles(), **arrivals)
+
+    def _arrival_fields(self) -> dict[str, Any]:
+        expected = self.cfg.node.expected_rate_hz
+        return {'lost_by_stamps': self.arrivals.by_stamps,
+                'lost_by_middleware': self.arrivals.by_middleware,
+                'expected_rate_hz': expected or None,
+                'received_rate_hz': self.arrivals.received_rate_hz,
+                'rate_shortfall': self.arrivals.rate_shortfall()}
 
     # -- control ----------------------------------------------------------------------------
     def update(self, cfg: Config, adding: bool | None = None) -> None:

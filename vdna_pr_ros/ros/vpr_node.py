@@ -31,7 +31,6 @@ from typing import Any
 from rcl_interfaces.msg import SetParametersResult
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -48,6 +47,7 @@ from vdna_pr_ros.pipeline.run_records import Frame, WindowOutput
 from vdna_pr_ros.pipeline.runner import LiveRunner, one_line
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import messages, params
+from vdna_pr_ros.ros.camera_subscription import subscribe_camera
 from vdna_pr_ros.ros.match_image import match_image
 from vdna_pr_ros.verification import Intrinsics
 
@@ -117,11 +117,14 @@ class VprNode(Node):
         else:
             profile = QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=10,
                                  reliability=QoSReliabilityPolicy.RELIABLE)
-        events = SubscriptionEventCallbacks(incompatible_qos=self._on_incompatible_qos) \
-            if qos == 'best_available' else None
-        return self.create_subscription(
-            messages.IMAGE_CLASSES[node.image_transport], node.image_topic, self._on_image,
-            profile, callback_group=self._image_group, event_callbacks=events)
+        incompatible = self._on_incompatible_qos if qos == 'best_available' else None
+        sub, reports_lost = subscribe_camera(
+            self, messages.IMAGE_CLASSES[node.image_transport], node.image_topic,
+            self._on_image, profile, self._image_group, incompatible,
+            self.runner.middleware_lost)
+        if reports_lost:
+            self.runner.middleware_lost(0)  # lost_by_middleware 0, not unknown
+        return sub
 
     def _on_incompatible_qos(self, info: Any) -> None:
         self._fallback.set()  # swapped from the timer: not from inside the subscription's event
