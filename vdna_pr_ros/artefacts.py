@@ -9,6 +9,7 @@ folder and are renamed into place, so an interrupted write leaves the previous f
 from __future__ import annotations
 
 import contextlib
+import errno
 import glob
 import hashlib
 import logging
@@ -16,6 +17,7 @@ import os
 from pathlib import Path
 import pickle
 import re
+import shutil
 import tempfile
 import time
 from typing import Any, Iterable, Iterator
@@ -25,7 +27,7 @@ import numpy as np
 from vdna_pr_ros.errors import (
     ArtefactFormatError, IncompatibleArtefactError, OutputError, VdnaPrError)
 from vdna_pr_ros.memory.spill import ReleasingWriter
-from vdna_pr_ros.safe_load import load_error_text
+from vdna_pr_ros.safe_load import load_error_text, one_line
 
 LOG = logging.getLogger(__name__)
 
@@ -130,11 +132,30 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except VdnaPrError:
         raise
     except Exception as err:  # torch raises RuntimeError on a full disk, OSError elsewhere
-        raise OutputError(f'cannot write {str(path)!r} ({type(err).__name__}: {err}); the '
+        raise OutputError(f'cannot write {str(path)!r} ({_write_failure(path, err)}); the '
                           'previous file, if any, is unchanged') from err
     finally:
         with contextlib.suppress(OSError):
             tmp_path.unlink()
+
+
+#: Bytes free below which a failed write is put down to a full disk (torch's own message on
+#: ENOSPC is "unexpected pos 254336 vs 254288", which names no cause).
+FULL_DISK_BYTES = 1 << 20
+
+
+def _write_failure(path: Path, err: BaseException) -> str:
+    """Say why a write failed, naming a full disk (or quota) as such."""
+    text = f'{type(err).__name__}: {one_line(str(err))}'
+    if isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f'no space left on the device of {str(path.parent)!r}: {err.strerror}'
+    try:
+        free = shutil.disk_usage(path.parent).free  # the temporary still holds its bytes
+    except OSError:
+        return text
+    if free < FULL_DISK_BYTES:
+        return f'no space left on the device of {str(path.parent)!r} ({free} bytes free; {text})'
+    return text
 
 
 def _fsync(path: Path) -> None:
