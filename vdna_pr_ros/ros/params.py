@@ -17,13 +17,17 @@ from dataclasses import dataclass
 import difflib
 import functools
 import math
+from pathlib import Path
 import re
+import sys
 from typing import Any, Iterable
 
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType)
+import rclpy
 from rclpy.exceptions import (
     InvalidParameterTypeException, InvalidParameterValueException, ParameterException)
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -219,3 +223,51 @@ def changes_from(params: Iterable[Parameter]) -> dict[str, Any]:
         spec = specs.get(param.name)
         out[param.name] = _python_value(spec, param) if spec else param.value
     return out
+
+
+#: What rcl adds to its argument errors that tells a user nothing (placeholders, C sources).
+_RCL_NOISE = re.compile(r'(\. )?Error: error not set|, at /\S+:\d+|failed to initialize rcl: ')
+
+
+_EXPECTED_ARGS = ('expected -p SECTION.NAME:=VALUE (e.g. -p node.top_k:=5) and --params-file '
+                  'naming a YAML file that exists')
+
+
+def check_ros_args(argv: Iterable[str]) -> None:
+    """
+    Refuse the ``--ros-args`` mistakes rcl reports only in a log line plus RCLError.
+
+    An empty or ``:=``-less ``-p`` rule, and a ``--params-file`` without a path or naming no
+    file; rcl goes on to check everything else.
+    """
+    words, ros = iter(argv), False
+    for word in words:
+        if word in ('--ros-args', '--'):
+            ros = word == '--ros-args'
+        elif ros and word in ('-p', '--param'):
+            rule = next(words, '')
+            name, sep, value = rule.partition(':=')
+            if not (name and sep and value):
+                raise ConfigError(f'bad --ros-args: parameter rule {word} {rule!r} has no '
+                                  f'NAME:=VALUE; {_EXPECTED_ARGS}')
+        elif ros and word == '--params-file':
+            path = next(words, '')
+            if not path or not Path(path).is_file():
+                what = f'{path!r} is not a file' if path else 'needs a path after it'
+                raise ConfigError(f'bad --ros-args: --params-file {what}; {_EXPECTED_ARGS}')
+
+
+def init_rclpy(args: list[str] | None = None, **kwargs: Any) -> None:
+    """
+    Call ``rclpy.init``; a malformed ``-p`` or a missing ``--params-file`` is a ConfigError.
+
+    rcl parses ``--ros-args`` there and logs an error line, then raises RCLError with a
+    traceback's worth of context; the common mistakes are caught first (one line, exit 2),
+    anything else rcl refuses is cut down to its message.
+    """
+    check_ros_args(sys.argv if args is None else args)
+    try:
+        rclpy.init(args=args, **kwargs)
+    except _rclpy.RCLError as err:
+        text = _RCL_NOISE.sub('', str(err)).strip().rstrip('.')
+        raise ConfigError(f'bad --ros-args: {text}; {_EXPECTED_ARGS}') from None

@@ -302,7 +302,7 @@ def main(args: list[str] | None = None) -> int:
     guard = signals.guard()
     guard.starting(0, '[vpr_node] interrupted during start-up: exiting')
     try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        params.init_rclpy(args, signal_handler_options=SignalHandlerOptions.NO)
         node = VprNode()
     except VdnaPrError as err:
         print(f'[vpr_node] error: {err}', file=sys.stderr)
