@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 from rosbags.rosbag1 import Writer as Writer1
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer as Writer2
 
 from vdna_pr_ros.errors import SourceError
 from vdna_pr_ros.io.bagio import typestore
@@ -70,11 +70,14 @@ class _Messages:
         return self.store.serialize_cdr(msg, msg.__msgtype__)
 
 
-def _open_writer(path: Path, storage: str) -> Any:
+def _open_writer(path: Path, storage: str, zstd_messages: bool = False) -> Any:
     if storage == 'ros1':
         return Writer1(path)
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
-    return Writer2(path, version=Writer2.VERSION_LATEST, storage_plugin=plugin)
+    writer = Writer2(path, version=Writer2.VERSION_LATEST, storage_plugin=plugin)
+    if zstd_messages:  # as `ros2 bag record --compression-mode message` writes them
+        writer.set_compression(CompressionMode.MESSAGE, CompressionFormat.ZSTD)
+    return writer
 
 
 def _add_connection(writer: Any, topic: str, msgtype: str, store: Any,
@@ -89,13 +92,13 @@ def _add_connection(writer: Any, topic: str, msgtype: str, store: Any,
 
 def _write(path: Path, frames: Iterable[tuple[int, np.ndarray]], topic: str, compressed: bool,
            storage: str, encoding: str, frame_id: str, poses: list[Pose], pose_topic: str,
-           fmt: str, short_names: bool = False) -> int:
+           fmt: str, short_names: bool = False, zstd_messages: bool = False) -> int:
     ros1 = storage == 'ros1'
     store = typestore('ROS1_NOETIC' if ros1 else 'ROS2_JAZZY')
     build = _Messages(store, ros1)
     short_names = short_names and not ros1
     count = 0
-    with _open_writer(path, storage) as writer:
+    with _open_writer(path, storage, zstd_messages) as writer:
         img_conn = _add_connection(writer, topic, COMPRESSED if compressed else IMAGE, store,
                                    short_names)
         odo_conn = _add_connection(writer, pose_topic, ODOMETRY, store,
@@ -123,7 +126,7 @@ def write_image_bag(path: str | Path, frames: Iterable[tuple[int, np.ndarray]],
                     storage: str = 'sqlite3', encoding: str = 'rgb8', frame_id: str = 'camera',
                     poses: Iterable[Pose] | None = None, *, pose_topic: str = '/odom',
                     fmt: str = 'jpeg', overwrite: bool = False,
-                    short_type_names: bool = False) -> int:
+                    short_type_names: bool = False, zstd_messages: bool = False) -> int:
     """
     Write ``(stamp_ns, rgb)`` frames as an image bag; return the number of frames written.
 
@@ -138,6 +141,7 @@ def write_image_bag(path: str | Path, frames: Iterable[tuple[int, np.ndarray]],
     time = header stamp. The bag appears at ``path`` only once complete.
     ``short_type_names`` writes the types of a ROS 2 bag as ``sensor_msgs/Image`` (the ROS 1
     spelling some recorders and converters use) instead of ``sensor_msgs/msg/Image``.
+    ``zstd_messages`` compresses each message with zstd (ROS 2; metadata.yaml says so).
     """
     if storage not in STORAGES:
         raise SourceError(f'unknown bag storage {storage!r}; expected one of {STORAGES}')
@@ -155,7 +159,7 @@ def write_image_bag(path: str | Path, frames: Iterable[tuple[int, np.ndarray]],
     tmp_dir = Path(tempfile.mkdtemp(prefix=f'.{path.name}.', dir=path.parent))
     try:
         count = _write(tmp_dir / path.name, frames, topic, compressed, storage, encoding,
-                       frame_id, pose_list, pose_topic, fmt, short_type_names)
+                       frame_id, pose_list, pose_topic, fmt, short_type_names, zstd_messages)
         if path.is_dir():
             shutil.rmtree(path)
         elif path.exists():

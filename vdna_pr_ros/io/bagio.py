@@ -14,6 +14,36 @@ from vdna_pr_ros.errors import DecodeError, SourceError, VdnaPrError
 from vdna_pr_ros.io.images import decode_error
 
 ROS2_SUFFIXES = ('.db3', '.mcap')
+#: Frame magic of zstd. A CDR message starts with its encapsulation (00 01 00 00 / 00 00 ...),
+#: so a message that starts with this was compressed per message by the recorder.
+ZSTD_MAGIC = b'\x28\xb5\x2f\xfd'
+
+
+def _zstd() -> Any:
+    try:
+        from compression import zstd  # Python 3.14
+    except ImportError:
+        from backports import zstd  # rosbags' own dependency before 3.14
+    return zstd
+
+
+def unpack_message(raw: Any, source: str) -> Any:
+    """
+    Return a message's CDR bytes, decompressing a per-message zstd frame.
+
+    A bag recorded with ``--compression-mode message`` says so in its metadata.yaml, and
+    rosbags then decompresses; a bare .db3/.mcap of such a bag has lost that file, and its
+    messages arrive here still compressed.
+    """
+    if bytes(raw[:4]) != ZSTD_MAGIC:
+        return raw
+    try:
+        return _zstd().decompress(bytes(raw))
+    except Exception as err:  # zstd raises its own error type (and ImportError without it)
+        raise SourceError(
+            f'{source}: the messages are compressed (zstd, per message) and cannot be '
+            f'decompressed here ({type(err).__name__}: {err}); pass the bag folder with its '
+            'metadata.yaml instead of the bare storage file') from err
 
 
 def canonical_msgtype(name: str) -> str:
@@ -162,7 +192,7 @@ class Bag:
         n = 0
         try:
             for _, recv_ns, raw in self.reader.messages(connections=conns):
-                yield n, int(recv_ns), raw
+                yield n, int(recv_ns), unpack_message(raw, f'bag {str(self.path)!r}')
                 n += 1
         except VdnaPrError:
             raise
