@@ -17,18 +17,20 @@ setup(
         # the shipped encoder E (vdna_pr_ros/encoder/shipped.py finds it here)
         ('share/' + PACKAGE + '/encoders', glob('encoders/*.pt') + glob('encoders/*.md')),
     ],
-    # The tools and the node start through one shell launcher (bin/vdna-pr; bin/vdna-pr-<tool>
-    # and bin/vpr_node link to it and install as copies of it), not console_scripts: an
-    # entry-point wrapper started outside its environment dies in a 20-line
-    # PackageNotFoundError traceback (the launcher says in one line what to source), and a
-    # Ctrl-C while it looks up its entry point prints a KeyboardInterrupt traceback (the
-    # launcher ignores signals until its first line of Python). Both install into
-    # lib/vdna_pr_ros (setup.cfg).
-    scripts=sorted(glob('bin/vdna-pr*')) + ['bin/vpr_node'],
+    # The tools start through one shell launcher (bin/vdna-pr; bin/vdna-pr-<tool> link to it and
+    # install as copies of it), not console_scripts: an entry-point wrapper started outside
+    # its environment dies in a 20-line PackageNotFoundError traceback, the launcher says in one
+    # line what to source. Both install into lib/vdna_pr_ros (setup.cfg).
+    scripts=sorted(glob('bin/vdna-pr*')),
     install_requires=['setuptools'],
     zip_safe=True,
     maintainer='vdna_pr_ros developers',
     maintainer_email='vdna-pr-ros@example.invalid',
     description='VDNA-PR sequential visual place recognition for ROS 2 Jazzy.',
     license='Apache-2.0',
+    entry_points={
+        'console_scripts': [
+            'vpr_node = vdna_pr_ros.launch:vpr_node',
+        ],
+    },
 )

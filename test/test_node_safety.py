@@ -8,7 +8,6 @@ from pathlib import Path
 import re
 import signal
 import subprocess
-import sys
 import time
 
 from node_support import (
@@ -149,8 +148,6 @@ def test_signal_guard_defers_signals_during_a_save():
 def _installed_env() -> dict:
     site = next((EXE.parents[1]).glob('python3*/site-packages'))
     env = dds_env(new_domain())
-    # the installed launcher runs the environment's python3, as after `source scripts/env.sh`
-    env['PATH'] = os.pathsep.join([str(Path(sys.executable).parent), env.get('PATH', '')])
     env['PYTHONPATH'] = os.pathsep.join([str(site)] + [
         p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
     return env

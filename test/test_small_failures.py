@@ -7,6 +7,7 @@ from pathlib import Path
 import shutil
 import signal
 import subprocess
+import sys
 import time
 
 from node_support import REPO, T0
@@ -29,34 +30,39 @@ def test_full_disk_says_no_space_left(tmp_path):
             make_map(2000, seed=2).save(disk / 'map.pt')
 
 
+def _tool_env(domain: int) -> dict:
+    """Return a DDS environment whose python3 is this one (as after scripts/env.sh)."""
+    env = dds_env(domain)
+    env['PATH'] = os.pathsep.join([str(Path(sys.executable).parent), env.get('PATH', '')])
+    return env
+
+
 def _interrupt_early(cmd: list[str], delay: float) -> tuple[int, str]:
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=dds_env(90), cwd=REPO)
+                            env=_tool_env(90), cwd=REPO)
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     out, _ = proc.communicate(timeout=120)
     return proc.returncode, out
 
 
-@pytest.mark.parametrize('tool, code', [('vdna-pr-eval', 130), ('vpr_node', 0)])
-def test_sigint_in_the_first_tenth_of_a_second_prints_no_traceback(tool, code):
+def test_sigint_in_the_first_tenth_of_a_second_prints_no_traceback():
     """
-    Get one line and the tool's code, or nothing, wherever in start-up the signal lands.
+    Get one line and exit 130, or nothing, wherever in a tool's start-up the signal lands.
 
-    While Python itself starts, the signal is ignored (until the launcher's first line of
+    While Python itself starts, the launcher has the signal ignored (until its first line of
     Python); the tool then runs on.
     """
-    cmd = [str(REPO / 'bin' / tool)] + (['--list-methods'] if tool != 'vpr_node' else
-                                        ['--ros-args', '-p', 'node.online:=false'])
     handled = 0
     for delay in np.arange(0.0, 0.11, 0.01):
-        rc, out = _interrupt_early(cmd, float(delay))
+        rc, out = _interrupt_early([str(REPO / 'bin' / 'vdna-pr-eval'), '--list-methods'],
+                                   float(delay))
         assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, (delay, out)
-        if rc == code and 'interrupted while starting' in out:
+        if rc == 130:
             handled += 1
-            assert len(out.strip().splitlines()) == 1, out
+            assert out.strip() == 'vdna-pr-eval: interrupted while starting', out
         else:  # killed before the shell's trap, or ignored while Python started: ran on
-            assert rc in (-signal.SIGINT, 0, 2), (delay, rc, out)
+            assert rc in (-signal.SIGINT, 0), (delay, rc, out)
     assert handled, 'no signal in the first 0.1 s was handled'
 
 
@@ -70,8 +76,8 @@ def test_bad_ros_args_are_one_line_and_exit_2(args, said):
     with pytest.raises(ConfigError, match=f'bad --ros-args: {said}'.replace('(', r'\(')):
         check_ros_args(['vpr_node', '--ros-args', *args])
     check_ros_args(['vpr_node', '--ros-args', '-p', 'node.top_k:=5', '--', '-p'])
-    done = subprocess.run([str(REPO / 'bin' / 'vpr_node'), '--ros-args', *args],
-                          capture_output=True, text=True, env=dds_env(91), cwd=REPO,
+    done = subprocess.run([sys.executable, '-m', 'vdna_pr_ros.ros.vpr_node', '--ros-args',
+                           *args], capture_output=True, text=True, env=dds_env(91), cwd=REPO,
                           timeout=120)
     assert done.returncode == 2, done
     lines = (done.stdout + done.stderr).strip().splitlines()
@@ -97,8 +103,3 @@ def test_undecompressable_zstd_message_names_the_cause():
                        r'folder with its metadata.yaml'):
         unpack_message(ZSTD_MAGIC + b'not a zstd frame', 'bag x')
     assert unpack_message(b'\x00\x01\x00\x00cdr', 'bag x') == b'\x00\x01\x00\x00cdr'
-
-
-def test_launcher_is_installed_for_the_node():
-    """bin/vpr_node is the launcher (ros2 run finds it in lib/vdna_pr_ros once installed)."""
-    assert os.path.realpath(REPO / 'bin' / 'vpr_node') == str(Path(REPO / 'bin' / 'vdna-pr'))

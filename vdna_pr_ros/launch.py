@@ -1,11 +1,9 @@
 """
-A Python entry point of the node: SIGINT / SIGTERM handling before any heavy import.
+The node's console-script entry point: SIGINT / SIGTERM handling before any heavy import.
 
 Importing the node pulls in torch, OpenCV and rclpy (seconds); a Ctrl-C or SIGTERM in that
-time ends the process with one line and exit code 0 instead of a traceback. The installed
-``vpr_node`` is the shell launcher ``bin/vdna-pr`` (as for the tools, exit code 130 there),
-which also covers Python's own start; this function serves embedders that start the node
-from Python.
+time ends the process with one line and exit code 0 instead of a traceback. The tools' shell
+launchers (``bin/``) do the same with exit code 130.
 """
 
 from __future__ import annotations
