@@ -23,7 +23,7 @@ def _doc(accepted=True, scores=(0.3, 0.5), distance=0.2):
 
 def test_v2_document_round_trip_and_fields():
     doc = cand.parse(cand.dumps(_doc()))
-    assert doc['schema_version'] == 4 == cand.SCHEMA_VERSION
+    assert doc['schema_version'] == 5 == cand.SCHEMA_VERSION
     assert doc['accepted'] and [c['accepted'] for c in doc['candidates']] == [True, False]
     assert doc['candidates'][1]['distance'] is None  # outside this window's shortlist
     assert doc['acceptance']['ratio'] == 0.6 and doc['matching']['depth'] == 3
@@ -31,7 +31,7 @@ def test_v2_document_round_trip_and_fields():
     assert not rejected['accepted'] and not any(c['accepted'] for c in rejected['candidates'])
 
 
-def test_v4_validation_names_the_problem():
+def test_v5_validation_names_the_problem():
     doc = _doc()
     doc['candidates'][1]['sequence_score'] = 0.1
     with pytest.raises(ValueError, match='sequence scores .* are not ascending'):
@@ -46,9 +46,9 @@ def test_v4_validation_names_the_problem():
         cand.validate(doc)
     doc = _doc()
     doc['schema_version'] = 1
-    with pytest.raises(ValueError, match='reader understands version 4'):
+    with pytest.raises(ValueError, match='reader understands version 5'):
         cand.validate(doc)
-    assert cand.JSON_SCHEMA['properties']['schema_version'] == {'const': 4}
+    assert cand.JSON_SCHEMA['properties']['schema_version'] == {'const': 5}
 
 
 def test_live_summary_reports_precision_and_recall_at_full_precision():

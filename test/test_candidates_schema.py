@@ -1,4 +1,4 @@
-"""The ~/candidates JSON, version 4: verification fields, re-ranked order, rejections."""
+"""The ~/candidates JSON, version 5: verification fields, re-ranked order, loop closures."""
 
 from __future__ import annotations
 
@@ -6,13 +6,14 @@ import json
 
 import pytest
 
+from vdna_pr_ros.matching.decision import LoopDecision
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.verification import PairResult, REJECTED, VERIFIED
 
 T = 1_600_000_000_000_000_000
 
 
-def document(verifications: list, reranked: bool, distances=(0.1, 0.2)) -> dict:
+def document(verifications: list, reranked: bool, distances=(0.1, 0.2), **kwargs) -> dict:
     """Build a two-candidate document; ``verifications`` are PairResults or None."""
     cands = [{'entry': i, 'stamp_ns': T + i, 'distance': d, 'origin': 'map', 'pose': None,
               'sequence_score': d, 'speed': 1.0,
@@ -28,14 +29,14 @@ def document(verifications: list, reranked: bool, distances=(0.1, 0.2)) -> dict:
                     'accept_distance': 0.15},
         accepted=distances[0] <= 0.15, candidates=cands,
         latency_ms={'verify': 3.0, 'total': 9.0},
-        verification=cand.verification_info(True, 'orb', 20, reranked, True))
+        verification=cand.verification_info(True, 'orb', 20, reranked, True), **kwargs)
 
 
 def test_verified_candidate_with_pose_round_trips():
     pose = PairResult(VERIFIED, 50, 40, (0.0, 0.1, 0.0, 0.995), (1.0, 0.0, 0.0), 'essential')
     doc = document([pose, PairResult(REJECTED, 12)], reranked=False)
     parsed = cand.parse(cand.dumps(doc))
-    assert parsed['schema_version'] == 4 and parsed['verification']['verified']
+    assert parsed['schema_version'] == 5 and parsed['verification']['verified']
     first = parsed['candidates'][0]['verification']
     assert first['inliers'] == 40 and first['inlier_ratio'] == 0.8
     assert first['relative_pose']['scale'] == 'unknown'
@@ -65,7 +66,7 @@ def test_bad_verification_fields_are_named():
         cand.validate(doc)
     old = json.loads(cand.dumps(document([None, None], False)))
     old['schema_version'] = 1
-    with pytest.raises(ValueError, match='understands version 4'):
+    with pytest.raises(ValueError, match='understands version 5'):
         cand.validate(old)
 
 
@@ -81,4 +82,33 @@ def test_verified_pair_names_its_query_frame():
         cand.validate(bad)
     del bad['candidates'][0]['verification']['query_stamp_ns']
     with pytest.raises(ValueError, match='missing key'):
+        cand.validate(bad)
+
+
+def test_loop_closure_block_names_the_verifying_pair():
+    pair = PairResult(VERIFIED, 30, 25, frame_offset=7, map_entry=3, query_key=T - 7,
+                      model='homography')
+    closure = LoopDecision(True, True, 'verification', 'orb', 0.875)
+    doc = cand.parse(cand.dumps(document([pair, None], False, closure=closure,
+                                         entry_stamp=lambda entry: T + 100 * entry)))
+    assert doc['loop_closure'] == {
+        'loop_closure': True, 'decided_by': 'verification', 'verifier': 'orb',
+        'confidence': 0.875, 'origin': 'map', 'query_stamp_ns': T - 7, 'map_entry': 3,
+        'map_stamp_ns': T + 300, 'frame_offset': 7}
+    assert doc['candidates'][0]['verification']['model'] == 'homography'
+
+
+def test_loop_closure_block_without_verification_or_calibration():
+    closure = LoopDecision(True, True, 'sequence')  # confidence NaN: no calibration
+    block = cand.parse(cand.dumps(document([None, None], False, closure=closure)))['loop_closure']
+    assert block['confidence'] is None and block['verifier'] == ''
+    assert (block['query_stamp_ns'], block['map_entry'], block['map_stamp_ns'],
+            block['frame_offset']) == (T, 0, T, 0)
+    rejected = LoopDecision(False, False, 'sequence', confidence=0.1)
+    block = cand.parse(cand.dumps(document([None, None], False, closure=rejected)))['loop_closure']
+    assert not block['loop_closure'] and block['confidence'] == 0.1
+    assert block['map_entry'] is None and block['query_stamp_ns'] is None
+    bad = json.loads(cand.dumps(document([None, None], False, closure=closure)))
+    bad['loop_closure']['decided_by'] = 'hunch'
+    with pytest.raises(ValueError, match=r'loop_closure\.decided_by'):
         cand.validate(bad)

@@ -1,12 +1,15 @@
 """
-The versioned JSON document the node publishes on ``~/candidates`` (``std_msgs/String``).
+The versioned JSON document of one window (deprecated: ``~/candidates_json``).
 
-There is no standard ROS message for place-recognition candidates, so the node publishes one
-JSON object per processed window. Version 4 (``schema_version: 4``)::
+The node publishes its answer as typed messages (``vdna_pr_msgs/PlaceCandidates`` on
+``~/candidates``, ``vdna_pr_msgs/LoopClosure`` on ``~/loop_closures``, see
+:mod:`vdna_pr_ros.ros.typed_messages`), made from this document. With ``node.publish_json``
+it also publishes the document itself as ``std_msgs/String`` on ``~/candidates_json``, for one
+more version. Version 5 (``schema_version: 5``)::
 
     {
       "schema": "vdna_pr_ros/candidates",
-      "schema_version": 4,
+      "schema_version": 5,
       "header": {"stamp": {"sec": 1600000012, "nanosec": 250000000},
                  "stamp_ns": 1600000012250000000, "frame_id": "camera"},
       "window": {"length": 5, "stamps_ns": [...5 ints, oldest first...]},
@@ -38,6 +41,9 @@ JSON object per processed window. Version 4 (``schema_version: 4``)::
       ],
       "verification": {"enabled": true, "features": "orb", "min_inliers": 20,
                        "reranked": true, "verified": true, "intrinsics": true},
+      "loop_closure": {"loop_closure": true, "decided_by": "verification", "verifier": "orb",
+                       "confidence": 0.97, "origin": "map", "query_stamp_ns": 1600000012250000000,
+                       "map_entry": 49, "map_stamp_ns": 1600000012250000000, "frame_offset": 0},
       "latency_ms": {"decode": 2.1, "backbone": 95.0, ..., "total": 130.2}
     }
 
@@ -98,9 +104,21 @@ Field meanings:
   first, by inliers; otherwise by distance) and whether the first candidate is verified
   (``verified``: what a SLAM back-end should require before adding a loop constraint).
 
+* ``loop_closure`` (new in v5): the loop-closure decision on the window
+  (:class:`~vdna_pr_ros.matching.decision.LoopDecision`): ``loop_closure`` (accepted and, with
+  verification on, verified: a SLAM back-end adds these), ``decided_by`` (one of
+  :data:`~vdna_pr_ros.matching.decision.EVIDENCE`), ``verifier`` (``''`` when none counted),
+  ``confidence`` (calibrated probability in [0, 1]; null while the map carries no
+  calibration). For a loop closure it also names the two frames the constraint joins (null
+  otherwise): the best candidate's verifying pair when that pair's map frame is a map entry's
+  (``query_stamp_ns``, ``map_entry`` with its newest frame's stamp ``map_stamp_ns``,
+  ``frame_offset``), else the window's newest frame and the best candidate's entry (offset 0);
+  ``origin`` is the best candidate's.
+
 Version 1 ranked by single-window distance and accepted on ``accept_distance`` alone.
 Version 2 verified the newest frames only and had no ``frame_offset`` / ``map_entry``.
 Version 3 tried the window's pairs only and had no ``query_stamp_ns``.
+Version 4 had no ``loop_closure`` block and no ``homography`` model.
 A later, incompatible change increments ``schema_version``; consumers should check it.
 :data:`JSON_SCHEMA` is the same contract as a JSON Schema (draft 2020-12) document, and
 :func:`validate` checks a parsed document against it without third-party packages.
@@ -110,14 +128,17 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
+from vdna_pr_ros.matching.decision import EVIDENCE, LoopDecision
 from vdna_pr_ros.pipeline.run_records import WindowOutput
 
 SCHEMA_NAME = 'vdna_pr_ros/candidates'
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 ORIGINS = ('map', 'online', 'store')
 STATUSES = ('verified', 'rejected', 'not_available', 'not_verifiable', 'skipped', 'off')
+#: Verification models (``None``: no model was fitted).
+MODELS = ('fundamental', 'essential', 'homography')
 
 _INT = {'type': 'integer'}
 _NUM = {'type': 'number'}
@@ -141,7 +162,7 @@ _VERIFICATION = {
                    'matches': {'type': 'integer', 'minimum': 0},
                    'inliers': {'type': 'integer', 'minimum': 0},
                    'inlier_ratio': {'type': 'number', 'minimum': 0},
-                   'model': {'enum': ['fundamental', 'essential', None]},
+                   'model': {'enum': [*MODELS, None]},
                    'relative_pose': _RELATIVE_POSE,
                    'frame_offset': {'type': 'integer', 'minimum': 0},
                    'map_entry': {'type': ['integer', 'null'], 'minimum': 0},
@@ -172,14 +193,26 @@ _ACCEPTANCE = {'type': 'object',
                               'agree_m': {'type': 'integer', 'minimum': 1},
                               'accept_distance': _UNIT}}
 
-#: The v4 contract as a JSON Schema document (for consumers that use a validator library).
+_NULL_INT = {'type': ['integer', 'null']}
+_LOOP_CLOSURE = {
+    'type': 'object',
+    'required': ['loop_closure', 'decided_by', 'verifier', 'confidence', 'origin',
+                 'query_stamp_ns', 'map_entry', 'map_stamp_ns', 'frame_offset'],
+    'properties': {'loop_closure': {'type': 'boolean'}, 'decided_by': {'enum': list(EVIDENCE)},
+                   'verifier': _STR,
+                   'confidence': {'type': ['number', 'null'], 'minimum': 0},
+                   'origin': {'enum': [*ORIGINS, None]}, 'query_stamp_ns': _NULL_INT,
+                   'map_entry': _NULL_INT, 'map_stamp_ns': _NULL_INT,
+                   'frame_offset': {'type': ['integer', 'null'], 'minimum': 0}}}
+
+#: The v5 contract as a JSON Schema document (for consumers that use a validator library).
 JSON_SCHEMA: dict = {
     '$schema': 'https://json-schema.org/draft/2020-12/schema',
     'title': 'vdna_pr_ros place-recognition candidates',
     'type': 'object',
     'required': ['schema', 'schema_version', 'header', 'window', 'map', 'method', 'metric',
                  'matching', 'acceptance', 'accept_distance', 'accepted', 'candidates',
-                 'verification', 'latency_ms'],
+                 'verification', 'loop_closure', 'latency_ms'],
     'properties': {
         'schema': {'const': SCHEMA_NAME},
         'schema_version': {'const': SCHEMA_VERSION},
@@ -209,6 +242,7 @@ JSON_SCHEMA: dict = {
                                         'min_inliers': _INT, 'reranked': {'type': 'boolean'},
                                         'verified': {'type': 'boolean'},
                                         'intrinsics': {'type': 'boolean'}}},
+        'loop_closure': _LOOP_CLOSURE,
         'latency_ms': {'type': 'object', 'additionalProperties': _NUM},
     },
 }
@@ -245,10 +279,53 @@ def verification_info(enabled: bool = False, features: str = 'none', min_inliers
             'intrinsics': bool(intrinsics)}
 
 
+#: Looks up the stamp of a map entry's newest frame (None: unknown).
+EntryStamp = Callable[[int], 'int | None']
+
+
+def _joined_pair(best: dict, stamp_ns: int,
+                 entry_stamp: EntryStamp | None) -> tuple[int, int, int | None, int]:
+    """Return (query stamp, map entry, its stamp, frame offset) a loop closure joins."""
+    check = best['verification']
+    if check['query_stamp_ns'] is not None and check['map_entry'] is not None:
+        entry = int(check['map_entry'])
+        if entry == best['entry']:
+            map_stamp = best['stamp_ns']
+        else:
+            map_stamp = entry_stamp(entry) if entry_stamp is not None else None
+        return (int(check['query_stamp_ns']), entry,
+                None if map_stamp is None else int(map_stamp), int(check['frame_offset']))
+    return int(stamp_ns), best['entry'], best['stamp_ns'], 0
+
+
+def closure_block(closure: LoopDecision | None, ranked: Sequence[dict], stamp_ns: int,
+                  entry_stamp: EntryStamp | None = None) -> dict:
+    """
+    Return the document's ``loop_closure`` block (see the module docstring).
+
+    ``ranked``: the document's candidates; ``entry_stamp`` finds the stamp of a verifying
+    pair's map entry other than the best candidate's own.
+    """
+    closure = closure or LoopDecision(False, False, 'none')
+    confidence = float(closure.confidence)
+    block = {'loop_closure': bool(closure.loop_closure and ranked),
+             'decided_by': str(closure.decided_by), 'verifier': str(closure.verifier),
+             'confidence': confidence if math.isfinite(confidence) else None,
+             'origin': None, 'query_stamp_ns': None, 'map_entry': None, 'map_stamp_ns': None,
+             'frame_offset': None}
+    if block['loop_closure']:
+        best = ranked[0]
+        block['origin'] = best['origin']
+        pair = _joined_pair(best, stamp_ns, entry_stamp)
+        block.update(zip(('query_stamp_ns', 'map_entry', 'map_stamp_ns', 'frame_offset'), pair))
+    return block
+
+
 def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
                   map_info: dict, method: str, matching: dict, acceptance: dict,
                   accepted: bool, candidates: Sequence[dict], latency_ms: dict,
-                  verification: dict | None = None) -> dict:
+                  verification: dict | None = None, closure: LoopDecision | None = None,
+                  entry_stamp: EntryStamp | None = None) -> dict:
     """
     Assemble a v4 document.
 
@@ -256,7 +333,8 @@ def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
     speed, origin, pose and optionally ``verification`` (:meth:`PairResult.to_dict`);
     ``acceptance`` the best one's sequence_score, ratio, consistency and the thresholds
     (accept_score, accept_ratio, agree_k, agree_m, accept_distance); ``accepted`` the decision
-    on the best candidate; ``verification`` the block of :func:`verification_info`.
+    on the best candidate; ``verification`` the block of :func:`verification_info`;
+    ``closure`` the loop-closure decision (:func:`closure_block`, with ``entry_stamp``).
     """
     ranked = []
     for rank, cand in enumerate(candidates, start=1):
@@ -296,11 +374,12 @@ def make_document(*, stamp_ns: int, frame_id: str, window_stamps: Sequence[int],
         'accepted': bool(ranked) and bool(accepted),
         'candidates': ranked,
         'verification': info,
+        'loop_closure': closure_block(closure, ranked, stamp_ns, entry_stamp),
         'latency_ms': {k: round(float(v), 3) for k, v in latency_ms.items()},
     }
 
 
-def document_of(out: WindowOutput) -> dict:
+def document_of(out: WindowOutput, entry_stamp: EntryStamp | None = None) -> dict:
     """Return the document of one window the live runner produced (node and in-order replays)."""
     result = out.result
     return make_document(
@@ -309,7 +388,8 @@ def document_of(out: WindowOutput) -> dict:
         matching=out.matching._asdict(), acceptance=out.acceptance._asdict(),
         accepted=result.accepted, candidates=result.candidates,
         latency_ms={k: v * 1e3 for k, v in out.latency_s.items()},
-        verification=verification_info(*out.verification))
+        verification=verification_info(*out.verification), closure=result.closure,
+        entry_stamp=entry_stamp)
 
 
 def dumps(doc: dict) -> str:
