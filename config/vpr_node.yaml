@@ -54,6 +54,9 @@
       overwrite_map: false
       # Publish ~/match_image (query and best match side by side).
       publish_match_image: false
+      # Deprecated, removed in the next version: also publish the candidates JSON document
+      # (std_msgs/String, vdna_pr_ros/ros/candidates.py) on ~/candidates_json.
+      publish_json: false
       # Seconds between /diagnostics messages. Range [0.01, 3600].
       diagnostics_period: 1.0
       # Largest accepted image (width x height); bigger messages are rejected as 'huge'.

@@ -2,15 +2,43 @@
 
 from __future__ import annotations
 
+import ctypes
+import importlib.util
 import os
 from pathlib import Path
 import shutil
+import sys
 from typing import Iterable
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get('VDNA_PR_SHARED', REPO.parent / 'shared'))
+#: The colcon install of the interface package (scripts/setup.sh builds it).
+MSGS_INSTALL = REPO / 'install' / 'vdna_pr_msgs'
+
+
+def _use_msgs_install() -> None:
+    """
+    Make ``vdna_pr_msgs`` importable here and in the node processes tests start.
+
+    ``source scripts/env.sh`` does this through install/setup.bash; a bare ``pytest`` run
+    gets the same PYTHONPATH and LD_LIBRARY_PATH entries. This process's own dynamic loader
+    read LD_LIBRARY_PATH at start-up, so the libraries that the type support loads by name
+    are loaded here first (a loaded library is found by its name).
+    """
+    if importlib.util.find_spec('vdna_pr_msgs') is not None or not MSGS_INSTALL.is_dir():
+        return
+    lib = MSGS_INSTALL / 'lib'
+    site = next(lib.glob('python3*/site-packages'))
+    sys.path.insert(0, str(site))
+    for name, entry in (('PYTHONPATH', site), ('LD_LIBRARY_PATH', lib)):
+        os.environ[name] = os.pathsep.join(filter(None, [str(entry), os.environ.get(name)]))
+    for path in sorted(lib.glob('lib*.so'), key=lambda p: 'generator_c' not in p.name):
+        ctypes.CDLL(str(path), mode=ctypes.RTLD_GLOBAL)
+
+
+_use_msgs_install()
 
 
 def require_shared(*parts: str) -> Path:

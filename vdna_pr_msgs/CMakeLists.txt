@@ -7,6 +7,11 @@ find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
 
+# Find the package's own libraries (and the ROS libraries it linked) without LD_LIBRARY_PATH:
+# the Python tools and tests then need only PYTHONPATH (test/conftest.py, scripts/env.sh).
+set(CMAKE_INSTALL_RPATH "$ORIGIN;$ORIGIN/../../..")
+set(CMAKE_INSTALL_RPATH_USE_LINK_PATH TRUE)
+
 # The .msg files are also the single source of truth of the Python tools' bag reader
 # (rosbags registers them from share/vdna_pr_msgs/msg or from this folder).
 rosidl_generate_interfaces(${PROJECT_NAME}

@@ -302,6 +302,9 @@ class NodeConfig:
     overwrite_map: bool = setting(False, dynamic=True)
     #: Publish ~/match_image (query and best match side by side).
     publish_match_image: bool = setting(False, dynamic=True)
+    #: Deprecated, removed in the next version: also publish the candidates JSON document
+    #: (std_msgs/String, vdna_pr_ros/ros/candidates.py) on ~/candidates_json.
+    publish_json: bool = setting(False, dynamic=True)
     #: Seconds between /diagnostics messages.
     diagnostics_period: float = setting(1.0, between=(0.01, 3600.0), dynamic=True)
     #: Largest accepted image (width x height); bigger messages are rejected as 'huge'.

@@ -18,13 +18,16 @@ uint64 map_version
 string map_frame_id
 # The two frames the constraint joins. With verification, the verifying pair: the query
 # frame frame_offset frames before the newest and map entry map_entry; without, the newest
-# query frame and the best candidate's entry (frame_offset 0).
+# query frame and the best candidate's entry (frame_offset 0). map_stamp: the stamp of the map
+# entry's newest frame (zero when the node could not look it up).
 builtin_interfaces/Time query_stamp
 int64 map_entry
 builtin_interfaces/Time map_stamp
 uint32 frame_offset
-# The window's best candidate (differs from map_entry when an older pair verified).
+# The window's best candidate (differs from map_entry when an older pair verified) and its
+# origin (PlaceCandidate.ORIGIN_*; for store candidates the entry ids are the store's).
 int64 candidate_entry
+string origin
 # The map entry's pose in map_frame_id, when known.
 bool has_map_pose
 geometry_msgs/Pose map_pose

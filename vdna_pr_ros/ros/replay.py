@@ -3,9 +3,10 @@ Replay a bag's images into a running node over DDS and collect its candidates.
 
 Used by the demo (``vdna-pr-demo``), the benchmark and the cross-process tests: messages are
 read from the bag as stored (the CDR bytes rosbag2 recorded) and published by a real rclpy
-publisher at a controlled rate, while a subscriber gathers ``~/candidates`` and
-``/diagnostics`` in a background executor. This module only talks DDS: the node is started by
-:mod:`vdna_pr_ros.ros.launcher` and what comes back is scored by
+publisher at a controlled rate, while subscribers gather ``~/candidates``
+(``vdna_pr_msgs/PlaceCandidates``, turned back into candidates documents),
+``~/loop_closures`` and ``/diagnostics`` in a background executor. This module only talks
+DDS: the node is started by :mod:`vdna_pr_ros.ros.launcher` and what comes back is scored by
 :mod:`vdna_pr_ros.evaluation.live`.
 """
 
@@ -24,12 +25,13 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from vdna_pr_msgs.msg import LoopClosure, PlaceCandidates
 
 from vdna_pr_ros.errors import SourceError
 from vdna_pr_ros.io import bagio
 from vdna_pr_ros.io.sources import IMAGE_TYPES
 from vdna_pr_ros.ros import candidates as cand
-from vdna_pr_ros.ros import messages
+from vdna_pr_ros.ros import messages, typed_messages
 
 
 @dataclass
@@ -139,13 +141,15 @@ class ContextNode:
 
 
 class Inbox:
-    """What the node sends back: its candidates documents and /diagnostics values."""
+    """What the node sends back: its candidates documents, loop closures, /diagnostics."""
 
     def __init__(self) -> None:
         """Start empty; ``on_candidates(doc)`` (optional) is called for each document."""
         self.docs: list[dict] = []
         self.arrivals: list[float] = []
         self.invalid: list[str] = []
+        #: The ``vdna_pr_msgs/LoopClosure`` messages, in arrival order.
+        self.closures: list[Any] = []
         self.diagnostics: list[dict[str, str]] = []
         self.on_candidates: Callable[[dict], None] | None = None
         self._lock = threading.Lock()
@@ -153,7 +157,7 @@ class Inbox:
     def _on_candidates(self, msg: Any) -> None:
         arrival = time.time()
         try:
-            doc = cand.parse(msg.data)
+            doc = cand.validate(typed_messages.document_from(msg))
         except ValueError as err:
             with self._lock:
                 self.invalid.append(str(err))
@@ -163,6 +167,10 @@ class Inbox:
             self.arrivals.append(arrival)
         if self.on_candidates is not None:
             self.on_candidates(doc)
+
+    def _on_closure(self, msg: Any) -> None:
+        with self._lock:
+            self.closures.append(msg)
 
     def _on_diagnostics(self, msg: Any) -> None:
         with self._lock:
@@ -199,8 +207,11 @@ class LiveClient(ContextNode, Inbox):
         Inbox.__init__(self)
         self.publisher = self.node.create_publisher(messages.IMAGE_CLASSES[transport],
                                                     image_topic, reliable(10))
-        self.node.create_subscription(messages.String, f'{node_name}/candidates',
-                                      self._on_candidates, reliable(1000))
+        self.node.create_subscription(PlaceCandidates,
+                                      f'{node_name}/candidates', self._on_candidates,
+                                      reliable(1000))
+        self.node.create_subscription(LoopClosure, f'{node_name}/loop_closures',
+                                      self._on_closure, reliable(1000))
         self.node.create_subscription(messages.DiagnosticArray, '/diagnostics',
                                       self._on_diagnostics, 10)
         self.executor = SingleThreadedExecutor(context=self.context)

@@ -5,10 +5,13 @@ Topics
     subscribes ``node.image_topic`` (``sensor_msgs/Image`` or ``CompressedImage``, see
     ``node.image_transport``) and optionally ``node.odom_topic`` (``nav_msgs/Odometry``) and
     ``verify.camera_info_topic`` (``sensor_msgs/CameraInfo``, intrinsics for relative poses);
-    publishes ``~/candidates`` (``std_msgs/String``, JSON, see
-    :mod:`vdna_pr_ros.ros.candidates`), ``~/candidate_poses`` (``geometry_msgs/PoseArray``),
-    ``~/match_image`` (``sensor_msgs/Image``, when ``node.publish_match_image``) and
-    ``/diagnostics`` (``diagnostic_msgs/DiagnosticArray``).
+    publishes ``~/candidates`` (``vdna_pr_msgs/PlaceCandidates``, every full window),
+    ``~/loop_closures`` (``vdna_pr_msgs/LoopClosure``, decided closures only), ``~/markers``
+    (``visualization_msgs/MarkerArray``, see :mod:`vdna_pr_ros.ros.markers`),
+    ``~/candidate_poses`` (``geometry_msgs/PoseArray``), ``~/match_image``
+    (``sensor_msgs/Image``, when ``node.publish_match_image``), ``/diagnostics``
+    (``diagnostic_msgs/DiagnosticArray``) and, deprecated, ``~/candidates_json``
+    (``std_msgs/String``, :mod:`vdna_pr_ros.ros.candidates`, when ``node.publish_json``).
 Services
     ``~/save_map`` and ``~/reset_window`` (``std_srvs/Trigger``), ``~/enable_adding``
     (``std_srvs/SetBool``).
@@ -46,9 +49,9 @@ from vdna_pr_ros.errors import DecodeError, VdnaPrError
 from vdna_pr_ros.pipeline.live import LivePipeline
 from vdna_pr_ros.pipeline.run_records import Frame, WindowOutput
 from vdna_pr_ros.pipeline.runner import LiveRunner, one_line
-from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import messages, params
 from vdna_pr_ros.ros.match_image import match_image
+from vdna_pr_ros.ros.outputs import WindowPublishers
 from vdna_pr_ros.verification import Intrinsics
 
 #: Seconds after creation during which discovery may still reveal a namesake node (model
@@ -160,7 +163,7 @@ class VprNode(Node):
                 'beside it at shutdown, and ~/save_map refuses')
 
     def _create_interfaces(self) -> None:
-        self.pub_candidates = self.create_publisher(messages.String, '~/candidates', 10)
+        self.outputs = WindowPublishers(self, self.runner)
         self.pub_poses = self.create_publisher(messages.PoseArray, '~/candidate_poses', 10)
         self.pub_match = self.create_publisher(messages.Image, '~/match_image', 2)
         self.pub_diag = self.create_publisher(messages.DiagnosticArray, '/diagnostics', 10)
@@ -216,8 +219,7 @@ class VprNode(Node):
     def _publish(self, out: WindowOutput) -> None:
         """Publish one window (called from the runner's threads)."""
         result, node = out.result, self.cfg.node
-        doc = cand.document_of(out)
-        self.pub_candidates.publish(messages.string(cand.dumps(doc)))
+        doc = self.outputs.publish(out, node.publish_json)
         poses = [c['pose'] for c in result.candidates if c.get('pose') is not None]
         if poses:
             self.pub_poses.publish(messages.pose_array(poses, result.stamp_ns, node.map_frame))
