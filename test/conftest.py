@@ -27,7 +27,9 @@ def _use_msgs_install() -> None:
     read LD_LIBRARY_PATH at start-up, so the libraries that the type support loads by name
     are loaded here first (a loaded library is found by its name).
     """
-    if importlib.util.find_spec('vdna_pr_msgs') is not None or not MSGS_INSTALL.is_dir():
+    spec = importlib.util.find_spec('vdna_pr_msgs')
+    # the source folder vdna_pr_msgs/ (no __init__.py) alone is a namespace package: no origin
+    if (spec is not None and spec.origin is not None) or not MSGS_INSTALL.is_dir():
         return
     lib = MSGS_INSTALL / 'lib'
     site = next(lib.glob('python3*/site-packages'))

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Collection, Iterator
 import functools
+import os
 from pathlib import Path
 from typing import Any
 
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import get_typestore, Stores
+from rosbags.typesys import get_types_from_msg, get_typestore, Stores
 
 from vdna_pr_ros.errors import DecodeError, SourceError, VdnaPrError
 from vdna_pr_ros.io.images import decode_error
@@ -54,10 +55,43 @@ class _Reader(AnyReader):
                 reader.open = functools.partial(_open_canonical, reader)
 
 
+#: The project's interface package: its .msg files define the node's messages for rosbags.
+MSGS_PACKAGE = 'vdna_pr_msgs'
+
+
+def msg_folder() -> Path | None:
+    """
+    Return the folder of ``vdna_pr_msgs``' .msg files (None: neither built nor checked out).
+
+    The source checkout's ``vdna_pr_msgs/msg`` first, else ``share/vdna_pr_msgs/msg`` of each
+    AMENT_PREFIX_PATH entry (an installed or colcon-built package).
+    """
+    roots = [Path(__file__).resolve().parents[2] / MSGS_PACKAGE / 'msg']
+    roots += [Path(p) / 'share' / MSGS_PACKAGE / 'msg'
+              for p in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
+    return next((r for r in roots if any(r.glob('*.msg'))), None)
+
+
+def project_types(folder: Path | None = None) -> dict:
+    """Return the rosbags definitions of the ``vdna_pr_msgs`` messages, from their .msg text."""
+    folder = msg_folder() if folder is None else folder
+    types: dict = {}
+    for path in sorted(folder.glob('*.msg')) if folder is not None else []:
+        types.update(get_types_from_msg(path.read_text(), f'{MSGS_PACKAGE}/msg/{path.stem}'))
+    return types
+
+
 @functools.lru_cache(maxsize=None)
 def typestore(store: str = 'ROS2_JAZZY') -> Any:
-    """Return a shared rosbags typestore, by ``Stores`` member name (default ROS2_JAZZY)."""
-    return get_typestore(getattr(Stores, store))
+    """
+    Return a shared rosbags typestore, by ``Stores`` member name (default ROS2_JAZZY).
+
+    It also knows the node's own messages (:func:`project_types`), so bags recorded from its
+    topics read without the definitions that rosbag2 may store beside them.
+    """
+    store = get_typestore(getattr(Stores, store))
+    store.register(project_types())
+    return store
 
 
 def bag_paths(path: str | Path) -> list[Path] | None:

@@ -212,7 +212,11 @@ def loop_closure_msg(doc: dict, entry_pose: EntryPose | None = None) -> LoopClos
 
 def closure_dict(msg: LoopClosure) -> dict:
     """Return the two frames a LoopClosure joins and its evidence as plain values."""
-    return {'query_stamp_ns': time_to_ns(msg.query_stamp), 'map_entry': msg.map_entry,
+    return {'stamp_ns': time_to_ns(msg.header.stamp), 'frame_id': msg.header.frame_id,
+            'map_id': msg.map_id, 'map_version': msg.map_version,
+            'map_frame_id': msg.map_frame_id, 'sequence_score': msg.sequence_score,
+            'inliers': msg.inliers,
+            'query_stamp_ns': time_to_ns(msg.query_stamp), 'map_entry': msg.map_entry,
             'map_stamp_ns': time_to_ns(msg.map_stamp), 'frame_offset': msg.frame_offset,
             'candidate_entry': msg.candidate_entry, 'origin': msg.origin,
             'decided_by': msg.decided_by, 'verifier': msg.verifier,
