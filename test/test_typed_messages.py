@@ -118,7 +118,7 @@ def test_every_message_crosses_processes(tmp_path, monkeypatch):
 
 def test_bag_written_with_rosbags_reads_back(tmp_path):
     store = bagio.typestore()
-    assert set(f'vdna_pr_msgs/msg/{n}' for n in NAMES) <= set(store.types)
+    assert {f'vdna_pr_msgs/msg/{n}' for n in NAMES} <= set(store.types)
     doc, typed = rich_document(), samples()
     bag = tmp_path / 'node_topics'
     with Writer(bag, version=9) as writer:
