@@ -1,9 +1,11 @@
 # Source me after `bash scripts/setup.sh`:  source scripts/env.sh
-# Activates .venv, sources the colcon install (install/setup.bash: PYTHONPATH, AMENT_PREFIX_PATH)
+# Activates .venv, sources the colcon install of both packages (install/setup.bash: PYTHONPATH,
+# LD_LIBRARY_PATH, AMENT_PREFIX_PATH, so that `import vdna_pr_msgs.msg` works)
 # and puts the tools (vdna-pr-map, vdna-pr-eval, ..., vpr_node) on PATH.
 _vdna_root=$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)
 if [ ! -f "$_vdna_root/.venv/bin/activate" ] \
-    || [ ! -f "$_vdna_root/install/vdna_pr_ros/share/vdna_pr_ros/package.xml" ]; then
+    || [ ! -f "$_vdna_root/install/vdna_pr_ros/share/vdna_pr_ros/package.xml" ] \
+    || [ ! -f "$_vdna_root/install/vdna_pr_msgs/share/vdna_pr_msgs/package.xml" ]; then
   echo "vdna_pr_ros: not set up yet; run \`bash $_vdna_root/scripts/setup.sh\` first" >&2
   unset _vdna_root
   return 1 2>/dev/null || exit 1

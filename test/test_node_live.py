@@ -26,7 +26,11 @@ from vdna_pr_ros.cli import map as map_cli
 from vdna_pr_ros.evaluation.live import live_recall, LiveRun, summarise
 from vdna_pr_ros.maps.build import map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.matching.decision import EVIDENCE
+from vdna_pr_ros.ros import candidates as cand
+from vdna_pr_ros.ros import typed_messages
 from vdna_pr_ros.ros.candidates import SCHEMA_VERSION
+from vdna_pr_ros.ros.messages import String, time_to_ns
 from vdna_pr_ros.ros.replay import read_bag_images
 
 RATE_HZ = 4.0
@@ -208,3 +212,136 @@ def test_live_node_verifies_with_the_frames_of_the_sequence(tmp_path, monkeypatc
                     d['window']['stamps_ns'][-1 - check['frame_offset']]
             # and the two frames of the pair show one place
             assert abs(int(map_frames[check['map_entry']]) - query_frame) <= 6, check
+
+
+@pytest.fixture(scope='module')
+def typed_run(tmp_path_factory, shared_map):
+    """
+    Every frame with every default and the deprecated JSON on; return what came back.
+
+    (typed documents, JSON documents, LoopClosure messages, the node's topic types)
+    """
+    map_path, _, queries = shared_map
+    tmp_path = tmp_path_factory.mktemp('typed')
+    overrides = {'node.map_path': str(map_path), 'node.image_topic': queries.topic,
+                 'node.image_transport': 'compressed', 'node.qos': 'reliable',
+                 'node.top_k': 10, 'node.publish_json': True}
+    with pytest.MonkeyPatch.context() as monkeypatch, \
+            RunningNode(tmp_path, monkeypatch, overrides, transport='compressed') as node:
+        cli = node.client
+        texts = cli.collect(String, '/vpr_node/candidates_json', 1000)
+        cli.play(queries.messages, RATE_HZ, lockstep_after=4, lockstep_timeout=30.0)
+        cli.wait_quiet(3.0, timeout=60)
+        types = dict(cli.node.get_topic_names_and_types())
+        assert not cli.invalid and node.proc.poll() is None, node.log()
+        return list(cli.docs), [cand.parse(m.data) for m in texts], list(cli.closures), types
+
+
+def test_typed_messages_carry_the_json_documents(shared_map, typed_run):
+    """Check PlaceCandidates against the JSON, field for field, and each LoopClosure too."""
+    map_path, _, queries = shared_map
+    docs, jsons, closures, types = typed_run
+    assert types['/vpr_node/candidates'] == ['vdna_pr_msgs/msg/PlaceCandidates']
+    assert types['/vpr_node/loop_closures'] == ['vdna_pr_msgs/msg/LoopClosure']
+    assert types['/vpr_node/markers'] == ['visualization_msgs/msg/MarkerArray']
+    assert len(docs) == len(jsons) >= 190
+    db = MapDatabase.load(map_path)
+    for typed, text in zip(docs, jsons):
+        typed, text = dict(typed), dict(text)
+        typed_block, json_block = typed.pop('loop_closure'), dict(text.pop('loop_closure'))
+        assert typed == text
+        if typed_block['map_stamp_ns'] is None:  # an older pair: the stamp is the message's
+            json_block['map_stamp_ns'] = None
+        assert typed_block == json_block
+    by_stamp = {d['header']['stamp_ns']: d for d in jsons}
+    decided = [d for d in jsons if d['loop_closure']['loop_closure']]
+    print(f'{len(closures)} LoopClosure messages for {len(decided)} decided windows of '
+          f'{len(docs)}')
+    assert len(closures) == len(decided) >= VERIFIED_FLOOR
+    for msg in closures:
+        got = typed_messages.closure_dict(msg)
+        doc = by_stamp[got['stamp_ns']]
+        block, best = doc['loop_closure'], doc['candidates'][0]
+        assert block['loop_closure'] and doc['accepted']
+        for key in ('query_stamp_ns', 'map_entry', 'map_stamp_ns', 'frame_offset', 'origin',
+                    'decided_by', 'verifier', 'confidence'):
+            assert got[key] == block[key], key
+        assert got['map_stamp_ns'] == db.stamps_ns[got['map_entry'], -1]
+        assert got['query_stamp_ns'] in queries.stamps_ns
+        assert (got['frame_id'], got['map_id'], got['map_version'], got['map_frame_id']) == (
+            doc['header']['frame_id'], doc['map']['id'], doc['map']['version'], 'map')
+        assert (got['candidate_entry'], got['sequence_score'], got['inliers']) == (
+            best['entry'], best['sequence_score'], best['verification']['inliers'])
+        assert got['decided_by'] in EVIDENCE and got['decided_by'] == 'verification'
+        # the bags carry no poses and no camera_info: no map pose, no relative pose
+        assert got['map_pose'] is None and got['relative_pose'] is None
+        assert not doc['verification']['intrinsics']
+    # live recall is the same from either transport
+    frame_of = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    assert live_recall(docs, frame_of, db.frame_indices, 2).to_dict() == \
+        live_recall(jsons, frame_of, db.frame_indices, 2).to_dict()
+
+
+def between_factor(msg, query_key, map_key):
+    """Return the README's gtsam between-factor of a LoopClosure (query frame -> map frame)."""
+    import gtsam
+    import numpy as np
+    if msg.has_relative_pose:
+        p, q = msg.relative_pose.pose.position, msg.relative_pose.pose.orientation
+        # LoopClosure: X_map = R X_query + t, i.e. the query camera's pose in the map camera's
+        measured = gtsam.Pose3(gtsam.Rot3.Quaternion(q.w, q.x, q.y, q.z),
+                               np.array([p.x, p.y, p.z])).inverse()
+        cov = np.asarray(msg.relative_pose.covariance).reshape(6, 6)
+    else:  # no intrinsics: "same place", rotation and translation loosely tied
+        measured = gtsam.Pose3()
+        cov = np.diag([msg.TRANSLATION_VARIANCE] * 3 + [msg.ROTATION_VARIANCE] * 3)
+    # gtsam orders a Pose3 tangent vector (rotation, translation); the message (x, y, z, r, p, y)
+    cov = np.block([[cov[3:, 3:], cov[3:, :3]], [cov[:3, 3:], cov[:3, :3]]])
+    return gtsam.BetweenFactorPose3(query_key, map_key, measured,
+                                    gtsam.noiseModel.Gaussian.Covariance(cov))
+
+
+def test_loop_closures_become_pose_graph_between_factors(shared_map, typed_run):
+    """A back-end's graph: odometry along both walks, one between-factor per LoopClosure."""
+    import gtsam
+    import numpy as np
+    map_path, _, queries = shared_map
+    closures = typed_run[2]
+    db = MapDatabase.load(map_path)
+    Q, M = gtsam.symbol_shorthand.Q, gtsam.symbol_shorthand.M
+    query_frame = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
+    map_frame = {int(s): int(f) for s, f in zip(db.stamps_ns[:, -1], db.frame_indices[:, -1])}
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    step = gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, 1.0]))  # synthetic: 1 m ahead
+    odometry = gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+    # the query walk starts 50 m off: only the loop closures can bring it onto the map's
+    for key, frames, start in ((Q, len(queries.stamps_ns), 50.0),
+                               (M, max(map_frame.values()) + 1, 0.0)):
+        for i in range(frames):
+            values.insert(key(i), gtsam.Pose3(gtsam.Rot3(), np.array([0.0, 0.0, start + i])))
+            if i:
+                graph.add(gtsam.BetweenFactorPose3(key(i - 1), key(i), step, odometry))
+    graph.add(gtsam.PriorFactorPose3(M(0), gtsam.Pose3(),
+                                     gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+    before = graph.size()
+    for msg in closures:
+        stamp_q = time_to_ns(msg.query_stamp)
+        stamp_m = time_to_ns(msg.map_stamp)
+        factor = between_factor(msg, Q(query_frame[stamp_q]), M(map_frame[stamp_m]))
+        graph.add(factor)
+        # the factor joins exactly the two frames the message names ...
+        assert list(factor.keys()) == [Q(query_frame[stamp_q]), M(map_frame[stamp_m])]
+        assert map_frame[stamp_m] == int(db.frame_indices[msg.map_entry, -1])
+        # ... and they are one place (the walks are aligned frame for frame, +-6 frames)
+        assert abs(query_frame[stamp_q] - map_frame[stamp_m]) <= 6
+    assert graph.size() - before == len(closures) >= VERIFIED_FLOOR
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    assert graph.error(result) <= graph.error(values)
+    # the closures pull each query frame onto its map frame
+    gaps = [abs(result.atPose3(Q(query_frame[time_to_ns(m.query_stamp)]))
+                .translation()[2]
+                - result.atPose3(M(map_frame[time_to_ns(m.map_stamp)]))
+                .translation()[2]) for m in closures]
+    print(f'{len(closures)} between-factors; median query-map gap after optimising '
+          f'{np.median(gaps):.2f} m (50 m before)')
+    assert np.median(gaps) < 6.0
