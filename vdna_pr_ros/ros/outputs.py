@@ -11,6 +11,7 @@ lock: entries are only ever appended, and a row once written never changes.
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
@@ -40,6 +41,8 @@ class WindowPublishers:
         self.markers = node.create_publisher(MarkerArray, '~/markers', 10)
         self.json = node.create_publisher(String, '~/candidates_json', 10)
         self.closure_count = 0
+        # the runner's threads (backbone, verifier) may both publish: marker state is shared
+        self._lock = threading.Lock()
         self._marked_version: Any = None
         self._marked_at = 0.0
 
@@ -69,7 +72,8 @@ class WindowPublishers:
         closure = typed_messages.loop_closure_msg(doc, self.entry_pose)
         if closure is not None:
             self.closures.publish(closure)
-        self._publish_markers(doc, closure)
+        with self._lock:
+            self._publish_markers(doc, closure)
         return doc
 
     def _publish_markers(self, doc: dict, closure: LoopClosure | None) -> None:
