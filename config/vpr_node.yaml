@@ -18,7 +18,7 @@
       # Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
       # [ro]
       map_path: ''
-      # frame_id of candidate poses (PoseArray header).
+      # frame_id of map poses (~/candidate_poses, ~/markers, map_frame_id of the messages).
       map_frame: 'map'
       # Candidates published per query. Range [1, 1000].
       top_k: 5

@@ -271,7 +271,7 @@ class NodeConfig:
     qos: str = setting('best_available', choices=('best_available', 'sensor_data', 'reliable'))
     #: Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
     map_path: str = ''
-    #: frame_id of candidate poses (PoseArray header).
+    #: frame_id of map poses (~/candidate_poses, ~/markers, map_frame_id of the messages).
     map_frame: str = setting('map', dynamic=True)
     #: Candidates published per query.
     top_k: int = setting(5, between=(1, 1000), dynamic=True)
