@@ -153,3 +153,17 @@ def test_msg_files_are_found_in_the_checkout():
     folder = bagio.msg_folder()
     assert folder == REPO / 'vdna_pr_msgs' / 'msg'
     assert {p.stem for p in folder.glob('*.msg')} == set(NAMES)
+
+
+def test_missing_build_is_one_clear_error(tmp_path):
+    """Without the install on PYTHONPATH, the interfaces say how to build them."""
+    env = {'PATH': '/usr/bin:/bin', 'HOME': str(tmp_path), 'PYTHONPATH': str(REPO)}
+    done = subprocess.run(
+        [sys.executable, '-c', 'from vdna_pr_ros.cli.common import run\n'
+         'import sys\n'
+         'sys.exit(run(lambda: __import__("vdna_pr_ros.ros.replay")))'],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1, done.stderr
+    assert 'Traceback' not in done.stderr
+    assert 'ERROR: cannot import the vdna_pr_msgs messages' in done.stderr
+    assert 'bash scripts/setup.sh' in done.stderr

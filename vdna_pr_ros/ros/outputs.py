@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 from std_msgs.msg import String
-from vdna_pr_msgs.msg import LoopClosure, PlaceCandidates
 from visualization_msgs.msg import MarkerArray
 
 from vdna_pr_ros.pipeline.run_records import WindowOutput
 from vdna_pr_ros.pipeline.runner import LiveRunner
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import markers, typed_messages
+from vdna_pr_ros.ros.interfaces import LoopClosure, PlaceCandidates
 from vdna_pr_ros.ros.messages import time_to_ns
 
 #: Seconds between republications of the map entries' marker while the map grows.

@@ -25,13 +25,13 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import QoSHistoryPolicy, QoSProfile, QoSReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from vdna_pr_msgs.msg import LoopClosure, PlaceCandidates
 
 from vdna_pr_ros.errors import SourceError
 from vdna_pr_ros.io import bagio
 from vdna_pr_ros.io.sources import IMAGE_TYPES
 from vdna_pr_ros.ros import candidates as cand
 from vdna_pr_ros.ros import messages, typed_messages
+from vdna_pr_ros.ros.interfaces import LoopClosure, PlaceCandidates
 
 
 @dataclass

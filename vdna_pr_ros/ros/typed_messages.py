@@ -16,12 +16,12 @@ import math
 from typing import Any, Callable
 
 from geometry_msgs.msg import Pose, PoseWithCovariance, Quaternion, Vector3
-from vdna_pr_msgs.msg import (
-    Acceptance, LoopClosure, MatchingSummary, PlaceCandidate, PlaceCandidates, Verification,
-    VerificationSettings)
 
 from vdna_pr_ros.matching.decision import LoopDecision
 from vdna_pr_ros.ros import candidates as cand
+from vdna_pr_ros.ros.interfaces import (
+    Acceptance, LoopClosure, MatchingSummary, PlaceCandidate, PlaceCandidates, Verification,
+    VerificationSettings)
 from vdna_pr_ros.ros.messages import header, ns_to_time, time_to_ns
 
 NAN = float('nan')
