@@ -16,6 +16,8 @@ by a frame of its sequence's earlier windows.
 from __future__ import annotations
 
 import json
+from pathlib import Path
+import re
 
 from conftest import require_shared
 from node_support import RunningNode
@@ -282,23 +284,14 @@ def test_typed_messages_carry_the_json_documents(shared_map, typed_run):
         live_recall(jsons, frame_of, db.frame_indices, 2).to_dict()
 
 
-def between_factor(msg, query_key, map_key):
-    """Return the README's gtsam between-factor of a LoopClosure (query frame -> map frame)."""
-    import gtsam
-    import numpy as np
-    if msg.has_relative_pose:
-        p, q = msg.relative_pose.pose.position, msg.relative_pose.pose.orientation
-        # LoopClosure: X_map = R X_query + t, i.e. the query camera's pose in the map camera's
-        measured = gtsam.Pose3(gtsam.Rot3.Quaternion(q.w, q.x, q.y, q.z),
-                               np.array([p.x, p.y, p.z])).inverse()
-        cov = np.asarray(msg.relative_pose.covariance).reshape(6, 6)
-    else:  # no intrinsics: "same place", rotation and translation loosely tied
-        measured = gtsam.Pose3()
-        cov = np.diag([msg.TRANSLATION_VARIANCE] * 3 + [msg.ROTATION_VARIANCE] * 3)
-    # gtsam orders a Pose3 tangent vector (rotation, translation); the message (x, y, z, r, p, y)
-    cov = np.block([[cov[3:, 3:], cov[3:, :3]], [cov[:3, 3:], cov[:3, :3]]])
-    return gtsam.BetweenFactorPose3(query_key, map_key, measured,
-                                    gtsam.noiseModel.Gaussian.Covariance(cov))
+def readme_between_factor():
+    """Return the README's ``between_factor`` (its python block, run as written)."""
+    text = (Path(__file__).resolve().parents[1] / 'README.md').read_text()
+    block = next(b for b in re.findall(r'^```python\n(.*?)^```', text, re.M | re.S)
+                 if 'def between_factor' in b)
+    namespace: dict = {}
+    exec(compile(block, 'README.md', 'exec'), namespace)  # noqa: S102 (the README's own code)
+    return namespace['between_factor']
 
 
 def test_loop_closures_become_pose_graph_between_factors(shared_map, typed_run):
@@ -307,6 +300,7 @@ def test_loop_closures_become_pose_graph_between_factors(shared_map, typed_run):
     import numpy as np
     map_path, _, queries = shared_map
     closures = typed_run[2]
+    between_factor = readme_between_factor()
     db = MapDatabase.load(map_path)
     Q, M = gtsam.symbol_shorthand.Q, gtsam.symbol_shorthand.M
     query_frame = {stamp: i for i, stamp in enumerate(queries.stamps_ns)}
