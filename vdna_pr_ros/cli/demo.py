@@ -392,6 +392,8 @@ def _run_live(args, plan, db, queries, client, proc, log_path, accept) -> int:
                        client.diagnostics[-1] if client.diagnostics else None,
                        len(queries.messages), plan['rate'], took)
     _report(args, plan, run, frame_of, map_frames)
+    print(f'{len(client.closures)} loop closures arrived on ~/loop_closures '
+          '(vdna_pr_msgs/LoopClosure)', flush=True)
     if proc.poll() is not None:
         print(f'the node exited early with code {proc.returncode}; see {log_path}',
               file=sys.stderr)
