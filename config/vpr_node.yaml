@@ -18,7 +18,7 @@
       # Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
       # [ro]
       map_path: ''
-      # frame_id of candidate poses (PoseArray header).
+      # frame_id of map poses (~/candidate_poses, ~/markers, map_frame_id of the messages).
       map_frame: 'map'
       # Candidates published per query. Range [1, 1000].
       top_k: 5
@@ -54,6 +54,9 @@
       overwrite_map: false
       # Publish ~/match_image (query and best match side by side).
       publish_match_image: false
+      # Deprecated, removed in the next version: also publish the candidates JSON document
+      # (std_msgs/String, vdna_pr_ros/ros/candidates.py) on ~/candidates_json.
+      publish_json: false
       # Seconds between /diagnostics messages. Range [0.01, 3600].
       diagnostics_period: 1.0
       # Frames per second the camera publishes (0 = unknown: estimated from the stamps).

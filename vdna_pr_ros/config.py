@@ -278,7 +278,7 @@ class NodeConfig:
     qos: str = setting('best_available', choices=('best_available', 'sensor_data', 'reliable'))
     #: Prebuilt map from vdna-pr-map (empty: start with an empty map; needs online true).
     map_path: str = ''
-    #: frame_id of candidate poses (PoseArray header).
+    #: frame_id of map poses (~/candidate_poses, ~/markers, map_frame_id of the messages).
     map_frame: str = setting('map', dynamic=True)
     #: Candidates published per query.
     top_k: int = setting(5, between=(1, 1000), dynamic=True)
@@ -309,6 +309,9 @@ class NodeConfig:
     overwrite_map: bool = setting(False, dynamic=True)
     #: Publish ~/match_image (query and best match side by side).
     publish_match_image: bool = setting(False, dynamic=True)
+    #: Deprecated, removed in the next version: also publish the candidates JSON document
+    #: (std_msgs/String, vdna_pr_ros/ros/candidates.py) on ~/candidates_json.
+    publish_json: bool = setting(False, dynamic=True)
     #: Seconds between /diagnostics messages.
     diagnostics_period: float = setting(1.0, between=(0.01, 3600.0), dynamic=True)
     #: Frames per second the camera publishes (0 = unknown: estimated from the stamps). Lost
