@@ -66,6 +66,8 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
         # verification on: the confident wrong window fails it, one correct one is verified
         doc['verification']['enabled'] = True
         doc['verification']['verified'] = q == 0
+        doc['loop_closure'] = {**doc['loop_closure'], 'loop_closure': q == 0,
+                               'decided_by': 'verification'}
         docs.append(doc)
     frame_of = {1000 + q: q for q in range(4)}
     run = live.LiveRun(docs, invalid=0, diagnostics=None, sent=4, rate_hz=4.0, took_s=1.0)
@@ -78,4 +80,5 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
     assert 'accepted 3 best matches, 66.7 % of them correct' in text
     assert 'recall at 100 % precision 50.0' in text
     assert out['verified_accepted'] == 1 and out['verified_precision'] == 1.0
-    assert 'accepted and verified (loop closures to use) 1, 100.0 %' in text
+    assert ("loop closures (to use) 1, 100.0 % of them correct; decided by "
+            "{'verification': 1}") in text

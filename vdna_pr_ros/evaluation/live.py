@@ -5,12 +5,13 @@ The demo (``vdna-pr-demo``), the benchmark of the node and the cross-process tes
 frames into a running node (:mod:`vdna_pr_ros.ros.replay`) and hand what came back here: the
 window ground truth of the replayed frames (the rule of ``vdna-pr-eval``), live Recall@N, and
 the node's decision scored at its operating point by :mod:`.operating` (the documents'
-``accepted`` and, with verification on, ``verification.verified``). :class:`LiveSummary` is the
+``accepted`` and, with verification on, their ``loop_closure`` decision). :class:`LiveSummary` is the
 typed result; :meth:`LiveSummary.to_dict` and :func:`format_summary` are its faces.
 """
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -178,10 +179,11 @@ def score_documents(docs: Sequence[dict], gt: GroundTruth) -> OperatingPrecision
         correct[rows] = gt.contains(np.array(rows, np.int64), best)
     # the documents say whether the node verifies; loop closures are scored only then
     checked = any(docs[i]['verification']['enabled'] for i in rows)
+    # a loop closure is the node's decision (verified, or the fallback where it cannot verify)
+    closes = [d['loop_closure']['loop_closure'] for d in docs]
     return operating_precision(
         [d['acceptance']['ratio'] for d in docs], [d['accepted'] for d in docs], correct,
-        gt.has_positive, [d['verification']['verified'] for d in docs] if checked else None,
-        'ratio', (1.0,))
+        gt.has_positive, closes if checked else None, 'ratio', (1.0,))
 
 
 def summarise(run: LiveRun, frame_of: dict[int, int], map_frames: np.ndarray,
@@ -210,8 +212,11 @@ def _precision_lines(summary: LiveSummary) -> list[str]:
     lines = [f'accepted {accepted.retrieved} best matches' + _correct_share(accepted.precision)]
     closures = summary.precision.loop_closures
     if closures is not None:
-        lines.append(f'accepted and verified (loop closures to use) {closures.point.retrieved}'
-                     + _correct_share(closures.point.precision))
+        decided = Counter(d['loop_closure']['decided_by'] for d in summary.run.docs
+                          if d['loop_closure']['loop_closure'])
+        lines.append(f'loop closures (to use) {closures.point.retrieved}'
+                     + _correct_share(closures.point.precision)
+                     + f'; decided by {dict(decided) or "-"}')
     if accepted.with_positive:
         lines.append(f'accepted {100 * accepted.fraction:.1f} % of the windows '
                      f'(recall {100 * accepted.recall:.1f}); recall at 100 % precision '
