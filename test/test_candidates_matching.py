@@ -80,5 +80,5 @@ def test_live_summary_reports_precision_and_recall_at_full_precision():
     assert 'accepted 3 best matches, 66.7 % of them correct' in text
     assert 'recall at 100 % precision 50.0' in text
     assert out['verified_accepted'] == 1 and out['verified_precision'] == 1.0
-    assert ("loop closures (to use) 1, 100.0 % of them correct; decided by "
+    assert ('loop closures (to use) 1, 100.0 % of them correct; decided by '
             "{'verification': 1}") in text

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
+from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.compact import fit_projection
 from vdna_pr_ros.maps.milvus_store import milvus_filter, MilvusStore
 from vdna_pr_ros.maps.store import FileStore, open_store, parse_uri, StoreFilter
@@ -162,3 +162,22 @@ def test_session_records_are_checked_on_reopen(tmp_path: Path):
     assert [s['session'] for s in again.sessions()] == ['r1@1', 'r1@2', 'r2@1']
     again.close()
     assert open_(str(tmp_path / 'map.pt')).begin_session('r1', 'x') == []  # files keep none
+
+
+def test_a_damaged_store_record_is_one_line_and_never_unpickled(tmp_path: Path):
+    """Records are JSON: a pickle (or any non-JSON value) is refused, never executed."""
+    import pickle
+    marker = tmp_path / 'ran'
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), 'w'))
+
+    uri = f'milvus:{tmp_path / "fleet.db"}'
+    store = open_(uri)
+    store.client.upsert(store.meta, [{'key': 'record', 'value': pickle.dumps(Payload()).hex(),
+                                      'v': [0.0, 0.0]}])
+    store.close()
+    with pytest.raises(ArtefactFormatError, match="record 'record' .* is not JSON") as err:
+        open_(uri)
+    assert '\n' not in str(err.value) and not marker.exists()

@@ -33,8 +33,10 @@ def test_markers_draw_entries_and_loop_closure_edges(tmp_path, monkeypatch):
     calib = tiny_calibration(tmp_path / 'calib.pt', walk[:8])
     overrides = tiny_params(calib, online=True, exclude_recent_s=3.0, accept_distance=1e-4,
                             top_k=3, odom_topic='/odom')
+    # a 30-frame walk: a 2-entry neighbourhood leaves the ratio test competitors early on
     overrides.update({'matching.sequence_length': 1, 'matching.agree_k': 1,
-                      'matching.agree_m': 1, 'verify.enabled': False})
+                      'matching.agree_m': 1, 'matching.neighbourhood': 2,
+                      'verify.enabled': False})
     msgs = image_msgs(walk + walk)
     with RunningNode(tmp_path, monkeypatch, overrides) as node:
         cli = node.client

@@ -5,7 +5,7 @@ The demo (``vdna-pr-demo``), the benchmark of the node and the cross-process tes
 frames into a running node (:mod:`vdna_pr_ros.ros.replay`) and hand what came back here: the
 window ground truth of the replayed frames (the rule of ``vdna-pr-eval``), live Recall@N, and
 the node's decision scored at its operating point by :mod:`.operating` (the documents'
-``accepted`` and, with verification on, their ``loop_closure`` decision). :class:`LiveSummary` is the
+``accepted`` and, with verification on, their ``loop_closure`` block). :class:`LiveSummary` is the
 typed result; :meth:`LiveSummary.to_dict` and :func:`format_summary` are its faces.
 """
 

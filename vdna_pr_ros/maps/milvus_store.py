@@ -26,7 +26,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from vdna_pr_ros.errors import ConfigError, IncompatibleArtefactError
+from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.compact import CompactProjection
 from vdna_pr_ros.maps.store_base import check_record, Hit, MapStore, StoreFilter
 
@@ -205,6 +205,20 @@ class MilvusStore(MapStore):
         return self.client.query(self.meta, filter=expr, output_fields=['key', 'value'],
                                  consistency_level='Strong')
 
+    def _decode(self, row: dict) -> dict:
+        """Read one JSON store record (records are never pickles); one line when damaged."""
+        try:
+            value = json.loads(row['value'])
+        except (TypeError, ValueError) as err:
+            raise ArtefactFormatError(
+                f'map store {self.uri!r}: record {row.get("key")!r} of collection '
+                f'{self.meta!r} is not JSON ({type(err).__name__}: {err}); the store is '
+                'damaged: remove that record or use another collection') from err
+        if not isinstance(value, dict):
+            raise ArtefactFormatError(f'map store {self.uri!r}: record {row.get("key")!r} '
+                                      f'holds {type(value).__name__}, expected a JSON object')
+        return value
+
     def _put_meta(self, key: str, value: dict) -> None:
         self.client.upsert(self.meta, [{'key': key, 'value': json.dumps(value),
                                         'v': [0.0, 0.0]}])
@@ -217,13 +231,13 @@ class MilvusStore(MapStore):
             # two first clients race: the record that stayed must be this client's too
             rows = self._meta_rows('key == "record"')
         for row in rows:
-            check_record(json.loads(row['value']), record, where)
+            check_record(self._decode(row), record, where)
 
     # -- sessions ---------------------------------------------------------------------------
     def sessions(self) -> list[dict]:
         """Return the session records of the store (every robot's), oldest first."""
         rows = self._meta_rows('key like "session:%"')
-        found = [json.loads(r['value']) for r in rows]
+        found = [self._decode(r) for r in rows]
         return sorted(found, key=lambda s: s.get('opened_ns', 0))
 
     def begin_session(self, robot: str, session: str, map_id: str = '') -> list[dict]:
