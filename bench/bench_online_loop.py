@@ -74,7 +74,7 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
             'correct_closures': int((closed & right).sum()),
             'accepted': int(accepted.sum()), 'accepted_wrong': int((accepted & ~right).sum()),
             'first_closure_frame': first, 'rank1_right': int(right.sum()),
-            'decided_by': {k: int(((by == k) & closed).sum()) for k in set(by[closed])},
+            'decided_by': {str(k): int(((by == k) & closed).sum()) for k in set(by[closed])},
             'wrong': wrong}
 
 
