@@ -102,7 +102,13 @@ def run_node_until_exit(overrides: dict, domain: int, log_path: Path,
     """Start the node expecting it to exit by itself (start-up failure); return (rc, log)."""
     cmd = node_command(None, overrides)
     env = dict(os.environ, **LOCAL_DDS, ROS_DOMAIN_ID=str(domain))
-    done = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout)
+    try:
+        done = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired as err:  # say what it printed before it hung
+        text = ''.join(part.decode(errors='replace') if isinstance(part, bytes) else part
+                       for part in (err.stdout or '', err.stderr or ''))
+        log_path.write_text(text)
+        return -1, f'still running after {timeout} s; it printed:\n{text}'
     log_path.write_text(done.stdout + done.stderr)
     return done.returncode, done.stdout + done.stderr

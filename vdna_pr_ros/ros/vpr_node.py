@@ -55,8 +55,9 @@ from vdna_pr_ros.ros.outputs import WindowPublishers
 from vdna_pr_ros.verification import Intrinsics
 
 #: Seconds after creation during which discovery may still reveal a namesake node (model
-#: loading usually covers it; discovery on a loaded machine took over 1.5 s).
-NAMESAKE_WAIT_S = 3.0
+#: loading usually covers it; discovery on a loaded machine took over 1.5 s, and over 3 s
+#: while the test suite ran beside the demo).
+NAMESAKE_WAIT_S = 6.0
 
 
 class DuplicateNodeError(VdnaPrError):
