@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
-from vdna_pr_ros.matching.decision import accept_best, ClosureCalibration, UNVERIFIABLE
+from vdna_pr_ros.matching.decision import (accept_best, ClosureCalibration,
+                                           verification_closes)
 from vdna_pr_ros.verification import (
     FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
     status_counts, Verifier)
@@ -118,10 +119,8 @@ def closable(verification: dict, ratio: np.ndarray,
     the defaults, those of a map with no calibration of its own).
     """
     calibration = calibration or ClosureCalibration.of_map(None)
-    status = np.asarray(verification['status'])[:, 0]
-    fallback = np.isin(status, UNVERIFIABLE) & (
-        np.asarray(ratio, np.float64) <= calibration.fallback_ratio)
-    return (status == 'verified') | fallback, fallback
+    return verification_closes(np.asarray(verification['status'])[:, 0], ratio,
+                               calibration.fallback_ratio)
 
 
 def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,

@@ -109,13 +109,26 @@ def decide(sequence: bool | None, distance: float | None, origin: str | None, ga
     closure, used = accepted, ''
     if accepted and verification is not None:
         fallback = calibration.fallback_ratio if calibration is not None else 0.0
-        if verification in UNVERIFIABLE:
-            closure, decided_by = bool(ratio <= fallback), 'sequence_fallback'
-        else:
-            closure, decided_by, used = verification == 'verified', 'verification', verifier
+        closes, _ = verification_closes(verification, ratio, fallback)
+        closure = bool(closes)
+        decided_by, used = (('sequence_fallback', '') if verification in UNVERIFIABLE
+                            else ('verification', verifier))
     model = calibration.confidence if calibration is not None else None
     confidence = float(model(ratio)) if model is not None and origin is not None else math.nan
     return LoopDecision(bool(accepted), bool(closure), decided_by, used, confidence)
+
+
+def verification_closes(status, ratio, fallback_ratio: float):
+    """
+    Return (closes, by fallback): what a verification ``status`` does to an accepted candidate.
+
+    Flags or arrays, for one window or many. ``verified`` closes; an unverifiable status
+    closes when ``ratio`` is within ``fallback_ratio``; anything else does not.
+    """
+    status = np.asarray(status)
+    by_fallback = np.isin(status, UNVERIFIABLE) & (np.asarray(ratio, np.float64)
+                                                   <= fallback_ratio)
+    return (status == 'verified') | by_fallback, by_fallback
 
 
 def loop_closure(accepted, verified):
