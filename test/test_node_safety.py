@@ -8,6 +8,7 @@ from pathlib import Path
 import re
 import signal
 import subprocess
+import sys
 import time
 
 from node_support import (
@@ -150,25 +151,44 @@ def _installed_env() -> dict:
     env = dds_env(new_domain())
     env['PYTHONPATH'] = os.pathsep.join([str(site)] + [
         p for p in env.get('PYTHONPATH', '').split(os.pathsep) if p])
+    # the installed launcher runs the interpreter that installed it, not python3 on PATH
+    venv_bin = str(Path(sys.executable).parent)
+    env['PATH'] = os.pathsep.join(
+        p for p in env.get('PATH', '').split(os.pathsep) if p and p != venv_bin)
     return env
 
 
-# From 0.8 s: Python's own start and the console-script wrapper (before any package code
-# runs) take ~0.3 s; the rest covers imports, model and map loading, and the first spin.
-@pytest.mark.parametrize('sig, delays', [(signal.SIGINT, (0.8, 1.5, 3.0, 6.0)),
-                                         (signal.SIGTERM, (0.8, 2.0, 4.5))])
+def _interrupt(cmd: list[str], sig: signal.Signals, delay: float) -> tuple[int, str]:
+    """Signal the node ``delay`` s after its start; a second signal if the first was dropped."""
+    proc = subprocess.Popen(cmd, env=_installed_env(), cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(delay)
+    proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=20)
+    except subprocess.TimeoutExpired:  # ignored while Python itself started: it ran on
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=60)
+    return proc.returncode, out
+
+
+# From the first millisecond: while Python itself starts the launcher has signals ignored
+# (one there is dropped); from its first line of Python on, one line and exit 0; later the
+# imports, model and map loading, and the first spin.
+@pytest.mark.parametrize('sig, delays', [
+    (signal.SIGINT, (0.0, 0.01, 0.03, 0.06, 0.1, 0.2, 0.4, 0.8, 1.5, 3.0, 6.0)),
+    (signal.SIGTERM, (0.02, 0.8, 2.0, 4.5))])
 def test_signals_at_any_moment_of_start_up(tmp_path, sig, delays):
     assert EXE.exists(), 'run scripts/setup.sh (colcon build) first'
+    assert EXE.read_text().startswith('#!/bin/sh'), 'the node starts through bin/vdna-pr'
     calib = tiny_calibration(tmp_path / 'calib.pt', route(6, seed=1))
     cmd = node_command(None, tiny_params(calib, online=True), str(EXE))
     for delay in delays:
-        proc = subprocess.Popen(cmd, env=_installed_env(), cwd=REPO,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        time.sleep(delay)
-        proc.send_signal(sig)
-        out, _ = proc.communicate(timeout=60)
-        assert proc.returncode == 0, f'{sig.name} after {delay} s: exit {proc.returncode}\n{out}'
+        rc, out = _interrupt(cmd, sig, delay)
+        # -sig: the signal came before the launcher's first line (its trap)
+        assert rc in (0, -sig), f'{sig.name} after {delay} s: exit {rc}\n{out}'
         assert 'Traceback' not in out and 'RCLError' not in out, out
+        assert 'KeyboardInterrupt' not in out, out
         lines = [line for line in out.splitlines() if 'interrupted' in line]
         assert len(lines) <= 1, out
 

@@ -156,7 +156,7 @@ def command(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the console script."""
+    """Entry point of ``vdna-pr-train``."""
     args = parser().parse_args(argv)
 
     def checked() -> int:
