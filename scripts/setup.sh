@@ -23,8 +23,8 @@ fi
 # folder, so the interface package's folder is a base path of its own.
 if [ ! -f install/vdna_pr_ros/share/vdna_pr_ros/package.xml ] \
    || [ ! -f install/vdna_pr_msgs/share/vdna_pr_msgs/package.xml ] \
-   || [ -n "$(find vdna_pr_ros vdna_pr_msgs setup.py setup.cfg package.xml config \
-                -newer install/.built 2>/dev/null | head -1)" ]; then
+   || [ -n "$(find vdna_pr_ros vdna_pr_msgs bin resource encoders setup.py setup.cfg \
+                package.xml config -newer install/.built 2>/dev/null | head -1)" ]; then
   for tool in cmake cc c++; do
     command -v "$tool" >/dev/null 2>&1 || {
       echo "ERROR: building vdna_pr_msgs needs $tool (e.g. apt-get install cmake g++)" >&2
