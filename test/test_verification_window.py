@@ -102,6 +102,7 @@ def test_scores_follow_the_nodes_rule_rank_one_accepted_and_verified():
     verification = {'verified': np.array([[True, False], [False, True], [True, False],
                                           [False, False]]),
                     'inliers': np.array([[40, 0], [5, 30], [25, 0], [3, 2]]),
+                    'matches': np.array([[90, 4], [11, 70], [60, 3], [9, 8]]),
                     'frame_offset': np.array([[0, -1], [-1, 0], [2, -1], [-1, -1]]),
                     'status': np.array([[VERIFIED, REJECTED], [REJECTED, VERIFIED],
                                         [VERIFIED, REJECTED], [REJECTED, REJECTED]]),
@@ -116,6 +117,12 @@ def test_scores_follow_the_nodes_rule_rank_one_accepted_and_verified():
     assert checked['recall_at_100_precision'] == 2 / 4  # queries 0 and 2 of 4 with a positive
     assert scores['verified_queries'] == 2 and scores['verified_in_top_k'] == 3
     assert scores['verified_by_frame_offset'] == {'0': 1, '1': 0, '2': 1}
+    # each query's rank-1 evidence, for reading why a window did not close
+    assert scores['rank1_status'] == [VERIFIED, REJECTED, VERIFIED, REJECTED]
+    assert scores['rank1_matches'] == [90, 11, 60, 9]
+    assert scores['rank1_correct'] == [True, True, True, False]
+    assert scores['accepted'] == [True, True, False, True]
+    assert scores['acceptance_score'] == [0.1, 0.2, 0.3, 0.05]
 
 
 def test_a_sequence_claims_the_frames_of_its_earlier_windows():

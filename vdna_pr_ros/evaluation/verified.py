@@ -50,6 +50,7 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
     speeds = np.ones(ranked.shape) if speeds is None else np.asarray(speeds, np.float64)
     depth = np.ones(len(ranked), np.int64) if depth is None else np.asarray(depth, np.int64)
     inliers = np.zeros((len(ranked), top), np.int64)
+    matches = np.zeros((len(ranked), top), np.int64)
     verified = np.zeros((len(ranked), top), bool)
     offsets = np.full((len(ranked), top), -1, np.int64)
     rank_status = np.full((len(ranked), top), 'off', dtype=object)
@@ -63,13 +64,14 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
         results = verifier.verify(query_of(q), ranked[q, :top], claimed, k_query, k_map,
                                   budget_ms=0)
         inliers[q] = [r.inliers for r in results]
+        matches[q] = [r.matches for r in results]
         verified[q] = [r.verified for r in results]
         offsets[q] = [r.frame_offset if r.verified else -1 for r in results]
         rank_status[q, :len(results)] = [r.status for r in results]
         times[q] = sum(r.time_ms for r in results)
         for status, n in status_counts(results).items():
             counts[status] = counts.get(status, 0) + n
-    return {'inliers': inliers, 'verified': verified, 'frame_offset': offsets,
+    return {'inliers': inliers, 'matches': matches, 'verified': verified, 'frame_offset': offsets,
             'status': rank_status, 'time_ms': times, 'statuses': counts}
 
 
@@ -153,7 +155,13 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
         'statuses': dict(verification['statuses']),
         'verify_ms_per_query': {'mean': float(times.mean()), 'p50': float(np.median(times)),
                                 'p95': float(np.percentile(times, 95))},
+        # per query, the evidence of its rank 1 (why a window did or did not close)
+        'rank1_status': [str(s) for s in np.asarray(verification['status'])[:, 0]],
         'rank1_inliers': verification['inliers'][:, 0].tolist(),
+        'rank1_matches': verification['matches'][:, 0].tolist(),
+        'rank1_correct': gt.contains(rows, ranked[:, 0]).tolist(),
+        'accepted': np.asarray(accepted, bool).tolist(),
+        'acceptance_score': np.asarray(score, np.float64).tolist(),
         'rank1_frame_offset': offsets.tolist(),
     }
 
