@@ -13,12 +13,15 @@ With the shared MobileNetV2 and the Gardens Point bags:
    two threads, normalisation, sequence matching, geometric verification), ``reference`` (the
    same with the dense-count window on one thread: the node before the fast path),
    ``verify-off`` (default without verification), ``backbone-2-threads`` (default with the
-   backbone on two CPU threads instead of all but one);
+   backbone on two CPU threads instead of all but one), ``verify-all-candidates`` (default
+   with the verification of before its per-window cost work: every ``verify.top_k``
+   candidate tried, the newest frame described on the verifier thread);
 3. the day_left bag (CompressedImage) is replayed over DDS at each ``--rates`` value,
    ``--frames`` frames per rate (the 200-frame bag cycled), restamped at publication so that
    "stamp -> candidates received" is the true end-to-end latency;
 4. per rate: frames the node dropped, processed rate, end-to-end latency p50/p95, the
-   per-stage medians the node reports in each candidates document, and the 1-minute load
+   per-stage medians the node reports in each candidates document (and the verification's
+   95th percentile), and the 1-minute load
    average before and after. The highest rate with at most 1 % dropped frames is the sustained
    rate; the VDNA stages' share (binning + window + descriptor + normalise + search, the
    search including sequence scoring) of the backbone is measured in the same run.
@@ -59,7 +62,12 @@ VARIANTS = {
     'reference': {'node.incremental_window': False, 'node.pipeline_threads': 1},
     'backbone-2-threads': {'backbone.threads': 2},
     'verify-off': {'verify.enabled': False},
+    # the verification before the per-window cost work: every top_k candidate tried, and the
+    # newest frame's features extracted on the verifier thread
+    'verify-all-candidates': {'verify.stop_at_verified': False, 'verify.prefetch': False},
 }
+#: Stages whose 95th percentile is reported too (the verification target is a p95).
+P95_STAGES = ('verify',)
 
 
 def grow_map(db: MapDatabase, entries: int, seed: int = 0) -> MapDatabase:
@@ -103,11 +111,14 @@ def run_rate(client, msgs, rate: float) -> dict:
     e2e = (arrivals - stamps) * 1e3
     dropped = int(diag.get('dropped_frames', 0)) - int(diag0.get('dropped_frames', 0))
     stages = {s: float(np.median([d['latency_ms'].get(s, 0.0) for d in docs])) for s in STAGES}
+    p95 = {s: float(np.percentile([d['latency_ms'].get(s, 0.0) for d in docs], 95))
+           for s in P95_STAGES}
     return {'rate_hz': rate, 'sent': len(msgs), 'input_hz': len(msgs) / took,
             'windows': len(docs), 'dropped': dropped, 'dropped_pct': 100 * dropped / len(msgs),
             'processed_hz': (len(msgs) - dropped) / took,
             'e2e_p50_ms': float(np.percentile(e2e, 50)),
             'e2e_p95_ms': float(np.percentile(e2e, 95)), 'stages_ms': stages,
+            'stages_p95_ms': p95,
             'schema_ok': all(d['schema_version'] == SCHEMA_VERSION for d in docs),
             'load_before': load_before, 'load_after': os.getloadavg()[0]}
 
@@ -115,16 +126,18 @@ def run_rate(client, msgs, rate: float) -> dict:
 def table(rows: list[dict], entries: int) -> str:
     """Markdown report."""
     head = ('| variant | input Hz | dropped | processed Hz | e2e p50 ms | e2e p95 ms | load | '
-            + ' | '.join(STAGES) + ' |')
+            + ' | '.join(STAGES) + ' | ' + ' | '.join(f'{s} p95' for s in P95_STAGES) + ' |')
     lines = [f'Map: {entries} entries, {rows[0]["sent"]} frames per rate. Per-stage columns '
-             'are medians in ms; load is the 1-minute load average before / after the rate.',
-             '', head, '|' + '---|' * (7 + len(STAGES))]
+             'are medians in ms over the windows (`p95`: their 95th percentile); load is the '
+             '1-minute load average before / after the rate.',
+             '', head, '|' + '---|' * (7 + len(STAGES) + len(P95_STAGES))]
     for r in rows:
         lines.append(f'| {r["variant"]} | {r["input_hz"]:.1f} | '
                      f'{r["dropped"]} ({r["dropped_pct"]:.1f} %) | '
                      f'{r["processed_hz"]:.1f} | {r["e2e_p50_ms"]:.0f} | {r["e2e_p95_ms"]:.0f} | '
                      f'{r["load_before"]:.1f} / {r["load_after"]:.1f} | '
-                     + ' | '.join(f'{r["stages_ms"][s]:.1f}' for s in STAGES) + ' |')
+                     + ' | '.join(f'{r["stages_ms"][s]:.1f}' for s in STAGES) + ' | '
+                     + ' | '.join(f'{r["stages_p95_ms"][s]:.1f}' for s in P95_STAGES) + ' |')
     lines.append('')
     for variant in dict.fromkeys(r['variant'] for r in rows):
         lines.append(summary([r for r in rows if r['variant'] == variant], variant))
@@ -186,14 +199,21 @@ def shared_inputs(shared: Path) -> tuple[Path, Path, Path] | None:
     return model, right, left
 
 
-def benchmark_map(work: Path, model: Path, right: Path, entries: int, bins: int = 500) -> Path:
-    """Build (once) the day_right map and its copy grown to ``entries``; return the latter."""
+def benchmark_map(work: Path, model: Path, right: Path, entries: int, bins: int = 500,
+                  config: tuple[str, Path] | None = None) -> Path:
+    """
+    Build (once) the day_right map and its copy grown to ``entries``; return the latter.
+
+    ``config``: (tag, YAML file) given to ``vdna-pr-map --config`` (e.g. other local-feature
+    settings), the maps named with the tag.
+    """
     work.mkdir(parents=True, exist_ok=True)
-    tag = '' if bins == 500 else f'_b{bins}'
+    tag = ('' if bins == 500 else f'_b{bins}') + (f'_{config[0]}' if config else '')
     real_map, big = work / f'map{tag}.pt', work / f'map_{entries}{tag}.pt'
     if not real_map.exists():
+        extra = ['--config', str(config[1])] if config else []
         map_cli.main(['--map-source', str(right), '--backbone', f'onnx:{model}', '--seq-len',
-                      '5', '--bins', str(bins), '--out', str(real_map)])
+                      '5', '--bins', str(bins), '--out', str(real_map), *extra])
     if not big.exists():
         grow_map(MapDatabase.load(real_map), entries).save(big)
     return big

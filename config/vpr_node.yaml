@@ -213,6 +213,11 @@
       min_inliers: 20
       # Candidates verified per query, best descriptor distance first. Range [0, 1000].
       top_k: 5
+      # Stop at the first verified candidate, the rest off: the loop-closure decision reads
+      # rank 1 alone, so ranks 2..top_k would cost a pair each per window for nothing (with
+      # rerank, candidates nearer in descriptor distance than the verified one are still
+      # tried).
+      stop_at_verified: true
       # Claimed frame pairs tried per candidate, newest first; verified when one pair is.
       # The window claims that the query frame k before its newest shows the map frame k
       # before the entry's, the sequence that each earlier query window showed the map
@@ -220,6 +225,10 @@
       # (up to matching.sequence_length + L - 1), L = the window's own, 1 = the newest
       # frames only. Range [0, 10000].
       window_pairs: 0
+      # Node: extract each frame's local features on a thread of their own while its window
+      # is searched (off: on the verifier thread, adding to the window's verification time).
+      # [ro]
+      prefetch: true
       # Milliseconds of verification per query; candidates left when it is spent are
       # skipped. Range [0, 1e+06].
       budget_ms: 100.0

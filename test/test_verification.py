@@ -130,7 +130,7 @@ def test_small_images_are_not_verifiable_and_missing_features_not_available():
 
 
 def test_top_k_and_budget_limit_the_work():
-    verifier = Verifier(VerifyConfig(top_k=2))
+    verifier = Verifier(VerifyConfig(top_k=2, stop_at_verified=False))
     feats = verifier.extractor.extract(texture(8))
     results = verifier.verify_newest(feats, [0, 1, 2], lambda i: feats, budget_ms=0)
     assert [r.status for r in results] == [VERIFIED, VERIFIED, OFF]
@@ -139,7 +139,7 @@ def test_top_k_and_budget_limit_the_work():
 
 
 def test_rerank_puts_verified_first_in_descriptor_order():
-    verifier = Verifier(VerifyConfig())
+    verifier = Verifier(VerifyConfig(stop_at_verified=False))
     scene = texture(9)
     query = verifier.extractor.extract(scene)
     near = verifier.extractor.extract(plane_view(scene, rotation(2.0), np.zeros(3) + 0.05))

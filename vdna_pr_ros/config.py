@@ -372,12 +372,19 @@ class VerifyConfig:
     min_inliers: int = setting(20, between=(8, 100_000), dynamic=True)
     #: Candidates verified per query, best descriptor distance first.
     top_k: int = setting(5, between=(0, 1000), dynamic=True)
+    #: Stop at the first verified candidate, the rest ``off``: the loop-closure decision reads
+    #: rank 1 alone, so ranks 2..top_k would cost a pair each per window for nothing (with
+    #: rerank, candidates nearer in descriptor distance than the verified one are still tried).
+    stop_at_verified: bool = setting(True, dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
     #: window claims that the query frame k before its newest shows the map frame k before
     #: the entry's, the sequence that each earlier query window showed the map window on the
     #: candidate's matched path (verification.window). 0 = every claimed pair (up to
     #: matching.sequence_length + L - 1), L = the window's own, 1 = the newest frames only.
     window_pairs: int = setting(0, between=(0, 10_000), dynamic=True)
+    #: Node: extract each frame's local features on a thread of their own while its window
+    #: is searched (off: on the verifier thread, adding to the window's verification time).
+    prefetch: bool = True
     #: Milliseconds of verification per query; candidates left when it is spent are skipped.
     budget_ms: float = setting(100.0, between=(0.0, 1e6), dynamic=True)
     #: Order candidates verified first (each group by descriptor distance). Off by default:

@@ -80,9 +80,12 @@ class LiveVerification:
     def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
                intrinsics: Intrinsics | None, budget_ms: float | None = None) -> None:
         """Verify ``result``'s candidates in place (adds ``verification``; may re-rank)."""
+        # re-ranking puts the nearest verified candidate first: nearer ones are still tried
+        distances = [c['distance'] for c in result.candidates] if self.cfg.rerank else None
         outcomes = self.verifier.verify(query, range(len(result.candidates)),
                                         lambda i, n: pairs[i][:n] if i < len(pairs) else [],
-                                        intrinsics, self._map_intrinsics(), budget_ms)
+                                        intrinsics, self._map_intrinsics(), budget_ms,
+                                        distances)
         for cand, outcome in zip(result.candidates, outcomes):
             cand['verification'] = outcome.to_dict()
         if self.cfg.rerank and any(o.verified for o in outcomes):

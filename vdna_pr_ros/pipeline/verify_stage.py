@@ -7,12 +7,18 @@ described, the local features of the claimed frames: a candidate also claims its
 earlier windows (up to D + L - 1 frames), whose images are gone but whose features stay
 cached. Threaded, it runs on its own thread with a newest-only slot, and a window it had no
 time for goes out with its candidates ``skipped``; in order (offline), every window is
-verified before the next frame.
+verified before the next frame. Threaded (and with ``verify.prefetch``), each frame's local
+features are extracted on one more thread as soon as the window stage takes the frame
+(:meth:`VerifyStage.keep_image`): the extraction overlaps the window, descriptor and search
+instead of adding to the window's verification (the
+:class:`~vdna_pr_ros.verification.FeatureCache` holds the pending result, which the verifier
+waits for).
 """
 
 from __future__ import annotations
 
 from collections import deque
+from concurrent.futures import ThreadPoolExecutor
 import threading
 import time
 from typing import Callable
@@ -24,7 +30,8 @@ from vdna_pr_ros.pipeline.run_records import Frame, VerifyJob
 from vdna_pr_ros.pipeline.run_stats import RateLimitedLog, Stats
 from vdna_pr_ros.pipeline.streaming import LatestSlot
 from vdna_pr_ros.pipeline.window_result import Result
-from vdna_pr_ros.verification import FeatureCache, Intrinsics, PairResult, QueryFrames, SKIPPED
+from vdna_pr_ros.verification import (
+    FeatureCache, FeatureExtractor, Intrinsics, PairResult, QueryFrames, SKIPPED)
 
 #: Called with a job once its candidates carry their verification (or ``skipped``).
 Emit = Callable[[VerifyJob], None]
@@ -50,6 +57,9 @@ class VerifyStage:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._work, name='vpr_verify', daemon=True) \
             if threaded else None
+        self._describer = ThreadPoolExecutor(1, 'vpr_describe') \
+            if threaded and cfg.verify.prefetch else None
+        self._extractor: FeatureExtractor | None = None  # the describer's own detector
 
     def start(self) -> None:
         """Start the verifier thread (threaded mode)."""
@@ -62,10 +72,23 @@ class VerifyStage:
         self._slot.close()
         if self._thread is not None and self._thread.is_alive():
             self._thread.join(timeout=timeout)
+        if self._describer is not None:
+            self._describer.shutdown(wait=False, cancel_futures=True)
 
     def keep_image(self, frame: Frame) -> None:
-        """Hold ``frame``'s image while it is in the window."""
+        """Hold ``frame``'s image while it is in the window; threaded, start describing it."""
         self._recent.append((frame.stamp_ns, frame.rgb))
+        if self._describer is not None and not self._stop.is_set():
+            self._features.put_pending(frame.stamp_ns,
+                                       self._describer.submit(self._describe, frame.rgb))
+
+    def _describe(self, rgb: np.ndarray):
+        """Extract ``rgb``'s local features with the map's settings, on the describer thread."""
+        # its own detector: OpenCV's are not documented as safe to share between threads
+        wanted = self.pipeline.verifier.extractor
+        if self._extractor is None or self._extractor.describe() != wanted.describe():
+            self._extractor = FeatureExtractor.from_config(self.pipeline.verifier.cfg)
+        return self._extractor.extract(rgb)
 
     def set_intrinsics(self, intrinsics: Intrinsics) -> None:
         """Use ``intrinsics`` for relative poses; outcomes kept so far used other ones."""
@@ -141,7 +164,9 @@ class VerifyStage:
         for candidate in job.result.candidates[:self.pipeline.cfg.verify.top_k]:
             candidate['verification'] = dict(skipped)
         if job.result.added_entry is not None:
-            query = self.pipeline.verifier.extractor.extract(job.frame.rgb)
+            query = self._features.get(job.frame.stamp_ns)
+            if query is None:
+                query = self.pipeline.verifier.extractor.extract(job.frame.rgb)
             self._features.put(job.frame.stamp_ns, query)
             with self._lock:
                 self.pipeline.verification.attach(job.result.added_entry, query)

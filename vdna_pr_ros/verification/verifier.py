@@ -91,7 +91,8 @@ class Verifier:
     def verify(self, query: QueryFrames, entries: Sequence[int],
                pairs_of: Callable[[int, int], MapPairs],
                k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
-               budget_ms: float | None = None) -> list[PairResult]:
+               budget_ms: float | None = None,
+               order_key: Sequence[float] | None = None) -> list[PairResult]:
         """
         Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
@@ -101,7 +102,10 @@ class Verifier:
         rejected one. Pairs already tried (same query frame key, same map entry) are not
         computed again (:attr:`memo`). Only the first
         ``top_k`` are verified (the others get ``off``); once ``budget_ms`` (default
-        ``verify.budget_ms``; 0 = no limit) is spent, the rest get ``skipped``. ``k_map``
+        ``verify.budget_ms``; 0 = no limit) is spent, the rest get ``skipped``. With
+        ``verify.stop_at_verified`` the candidates after a verified one get ``off`` too,
+        except, when ``order_key`` (the re-ranking's key, :func:`rerank`) is given, those
+        whose key is below every verified one's (they would still be ranked first). ``k_map``
         defaults to ``k_query``: the same camera, possibly at another resolution.
         """
         budget = self.cfg.budget_ms if budget_ms is None else budget_ms
@@ -109,9 +113,9 @@ class Verifier:
         k_map = k_map or k_query
         deadline = time.perf_counter() + budget / 1e3 if budget > 0 else None
         n_pairs = min(self.cfg.window_pairs or len(query), len(query))
-        out = []
+        out: list[PairResult] = []
         for rank, entry in enumerate(entries):
-            if rank >= self.cfg.top_k:
+            if rank >= self.cfg.top_k or self._settled(out, rank, order_key):
                 out.append(PairResult(OFF))
                 continue
             if deadline is not None and time.perf_counter() >= deadline:
@@ -123,6 +127,17 @@ class Verifier:
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
+
+    def _settled(self, done: Sequence[PairResult], rank: int,
+                 order_key: Sequence[float] | None) -> bool:
+        """Whether candidate ``rank`` cannot change the outcome of those before it."""
+        if not self.cfg.stop_at_verified:
+            return False
+        keys = [i if order_key is None else order_key[i]
+                for i, result in enumerate(done) if result.verified]
+        if not keys:
+            return False
+        return order_key is None or order_key[rank] >= min(keys)
 
     def verify_newest(self, query: LocalFeatures, entries: Sequence[int],
                       features_of: Callable[[int], LocalFeatures | None],

@@ -24,6 +24,7 @@ holds its frame ``j``) and their stored features.
 from __future__ import annotations
 
 from collections import OrderedDict
+from concurrent.futures import Future
 import threading
 from typing import Any, Sequence
 
@@ -101,19 +102,34 @@ class FeatureCache:
     """
     Local features by frame key (a stamp), the ``size`` most recently stored.
 
-    Thread-safe: the node's verifier thread fills it while its worker may clear it.
+    An entry may be a future (:meth:`put_pending`: the node extracts a frame's features
+    while its window is searched), which :meth:`get` waits for. Thread-safe: the node's
+    verifier thread fills it while its worker may clear it.
     """
 
     def __init__(self, size: int = 16) -> None:
         """Keep at most ``size`` frames."""
         self.size = max(1, int(size))
-        self._items: OrderedDict[int, LocalFeatures] = OrderedDict()
+        self._items: OrderedDict[int, LocalFeatures | Future] = OrderedDict()
         self._lock = threading.Lock()
 
     def get(self, key: int) -> LocalFeatures | None:
-        """Return the features stored for ``key``, or None."""
+        """Return the features stored for ``key`` (waiting for pending ones), or None."""
         with self._lock:
-            return self._items.get(int(key))
+            found = self._items.get(int(key))
+        if not isinstance(found, Future):
+            return found
+        try:
+            return found.result()
+        except Exception:  # the caller extracts it again, and reports what fails
+            with self._lock:
+                if self._items.get(int(key)) is found:
+                    del self._items[int(key)]
+            return None
+
+    def put_pending(self, key: int, features: Future) -> None:
+        """Store the future of ``key``'s features (a failed one is dropped when asked for)."""
+        self.put(key, features)  # type: ignore[arg-type]
 
     def clear(self) -> None:
         """Forget every frame (frame keys were reused, e.g. stamps went backwards)."""
