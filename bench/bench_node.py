@@ -15,7 +15,8 @@ With the shared MobileNetV2 and the Gardens Point bags:
    ``verify-off`` (default without verification), ``backbone-2-threads`` (default with the
    backbone on two CPU threads instead of all but one), ``verify-all-candidates`` (default
    with the verification of before its per-window cost work: every ``verify.top_k``
-   candidate tried, the newest frame described on the verifier thread);
+   candidate tried, the newest frame described on the verifier thread), ``no-prefetch``
+   (default with the newest frame described on the verifier thread);
 3. the day_left bag (CompressedImage) is replayed over DDS at each ``--rates`` value,
    ``--frames`` frames per rate (the 200-frame bag cycled), restamped at publication so that
    "stamp -> candidates received" is the true end-to-end latency;
@@ -65,6 +66,7 @@ VARIANTS = {
     # the verification before the per-window cost work: every top_k candidate tried, and the
     # newest frame's features extracted on the verifier thread
     'verify-all-candidates': {'verify.stop_at_verified': False, 'verify.prefetch': False},
+    'no-prefetch': {'verify.prefetch': False},  # default with the newest frame described late
 }
 #: Stages whose 95th percentile is reported too (the verification target is a p95).
 P95_STAGES = ('verify',)
