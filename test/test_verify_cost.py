@@ -1,4 +1,4 @@
-"""The verification's per-window cost: stop at the first verified candidate, prefetched features."""
+"""Verification cost per window: stop at the first verified candidate, prefetched features."""
 
 from __future__ import annotations
 
@@ -135,4 +135,3 @@ def test_threaded_verification_gives_the_in_order_outcomes(prefetch, tmp_path):
     assert [[c['verification'] for c in o.result.candidates] for o in live] == checks
     statuses = [v['status'] for row in checks for v in row]
     assert statuses.count(VERIFIED) >= 10 and statuses.count(REJECTED) >= 10, statuses
-
