@@ -81,25 +81,26 @@ Field meanings:
   publication of this document (``total``); ``verify`` is the geometric verification.
 * ``candidates[].verification`` (new in v2): ``status`` is ``verified`` (at least
   ``verification.min_inliers`` RANSAC inliers), ``rejected``, ``not_available`` (the entry has
-  no local features, e.g. a map built without them), ``not_verifiable`` (an image too small
-  or featureless, e.g. 64x32), ``skipped`` (the time budget per frame was spent, or the
-  verifier was still busy with an older window) or ``off`` (verification disabled, or beyond
-  ``verify.top_k``); ``matches`` tentative matches after the ratio test and cross-check,
-  ``inliers`` and ``inlier_ratio`` of the RANSAC model (``fundamental`` without intrinsics,
-  ``essential`` with them). ``relative_pose`` (null unless verified with intrinsics): a point
-  ``X_q`` in the query camera frame is ``R X_q + t`` in the map entry's camera frame (OpenCV
-  camera axes), ``rotation`` a quaternion, ``translation_direction`` the unit ``t``; its
-  length (``scale``) is unknown from two views. ``frame_offset`` (new in v3): which of the
-  frame pairs the candidate claims this is: the query frame ``frame_offset`` frames before
-  the newest (``query_stamp_ns``, new in v4; inside the window while ``frame_offset`` < L,
-  else a frame of the sequence's earlier windows) against the map frame the candidate pairs
-  it with (the window's: as many frames before the entry's newest; the sequence's: on the
-  candidate's matched path, see ``vdna_pr_ros.verification.window``). The verifier tries the
-  newest pair first, then older ones, and stops at the first verified; an unverified
-  candidate reports its best pair. ``map_entry`` is the map entry whose newest frame that map
-  frame is (``entry`` itself at offset 0; null when that frame is not a map entry's).
-  ``relative_pose`` relates those two frames: a back-end adds the loop constraint between the
-  query frame ``query_stamp_ns`` and the map entry ``map_entry``.
+  no local features, e.g. a map built without them), ``not_verifiable`` (an image too small or
+  featureless, e.g. 64x32), ``skipped`` (the time budget per frame was spent, or the verifier
+  was still busy with an older window) or ``off`` (verification disabled, beyond
+  ``verify.top_k``, or after a verified candidate: ``verify.stop_at_verified``); ``matches``
+  tentative matches after the ratio test and cross-check, ``inliers`` and ``inlier_ratio`` of
+  the RANSAC model (``fundamental`` without intrinsics, ``essential`` with them).
+  ``relative_pose`` (null unless verified with intrinsics): a point ``X_q`` in the query camera
+  frame is ``R X_q + t`` in the map entry's camera frame (OpenCV camera axes), ``rotation`` a
+  quaternion, ``translation_direction`` the unit ``t``; its length (``scale``) is unknown from
+  two views. ``frame_offset`` (new in v3): which of the frame pairs the candidate claims this
+  is: the query frame ``frame_offset`` frames before the newest (``query_stamp_ns``, new in v4;
+  inside the window while ``frame_offset`` < L, else a frame of the sequence's earlier windows)
+  against the map frame the candidate pairs it with (the window's: as many frames before the
+  entry's newest; the sequence's: on the candidate's matched path, see
+  ``vdna_pr_ros.verification.window``). The verifier tries the newest pair first, then older
+  ones, and stops at the first verified; an unverified candidate reports its best pair.
+  ``map_entry`` is the map entry whose newest frame that map frame is (``entry`` itself at
+  offset 0; null when that frame is not a map entry's). ``relative_pose`` relates those two
+  frames: a back-end adds the loop constraint between the query frame ``query_stamp_ns`` and
+  the map entry ``map_entry``.
 * ``verification`` (new in v2): the settings, whether candidates were re-ranked (verified
   first, by inliers; otherwise by distance) and whether the first candidate is verified
   (``verified``: what a SLAM back-end should require before adding a loop constraint).
