@@ -151,7 +151,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--entries', type=int, default=10_000)
     p.add_argument('--frames', type=int, default=200)
     p.add_argument('--workdir', default='runs/profile_verify')
-    p.add_argument('--set', nargs='*', default=[], help='config overrides section.key=value')
+    p.add_argument('--set', nargs='+', action='extend', default=[],
+                   help='config overrides section.key=value')
     p.add_argument('--out', help='write the table here too')
     args = p.parse_args(argv)
     inputs = shared_inputs(Path(args.shared))
