@@ -13,7 +13,8 @@ int64 NO_ENTRY=-1
 
 # One of the STATUS_* values: verified (at least min_inliers RANSAC inliers), rejected,
 # not_available (the entry has no local features), not_verifiable (image too small or
-# featureless), skipped (time budget spent or verifier busy), off (disabled, beyond verify.top_k).
+# featureless), skipped (time budget spent or verifier busy), off (disabled, beyond
+# verify.top_k, or after a better-ranked candidate verified: verify.stop_at_verified).
 string status
 # status == verified.
 bool verified
