@@ -6,14 +6,17 @@ ratio alone. This study takes a ``vdna-pr-eval --verify --json`` run of a Nordla
 windows' rank 1, ratio and correctness) and dense-verifies each window's rank 1 on the
 backbone's own activation maps (:mod:`vdna_pr_ros.verification.dense`, its defaults: chosen on
 the Nordland training part), the newest frame pair only or each of the window's L pairs. It
-reports the recall at 100 % and 99 % precision of three decisions, each swept over the ratio:
+reports, per decision rule, the windows it lets close, how many of them are right, and the
+recall at 100 % and 99 % precision swept over the ratio:
 
-- ``ratio``: the current rule (every window not verifiable);
-- ``dense``: closes only windows whose rank 1 dense-verifies;
-- ``dense or fallback``: dense-verified, or the ratio within the fallback threshold.
+- the ratio alone (today's rule: every window not verifiable);
+- dense-verified on the newest pair;
+- dense-verified on at least m of the window's L pairs (m = 1 .. L), alone or with the ratio
+  fallback beside it.
 
-Usage: python bench/study_dense_decision.py RESULTS.json [--part val|train] [--pairs newest|window]
-       [--out FILE.md]
+Choose a rule on the training part (``--part train``), then score the validation part once.
+
+Usage: python bench/study_dense_decision.py RESULTS.json [--part val|train] [--out FILE.md]
 """
 
 from __future__ import annotations
@@ -53,12 +56,25 @@ def describe(backbone, paths: list[Path]) -> list:
     return out
 
 
+def _table(rules: dict, ratio: np.ndarray, correct: np.ndarray) -> str:
+    """Markdown rows: per rule, windows it lets close, right ones, R@100%P / R@99%P by ratio."""
+    has_pos = np.ones(len(ratio), bool)
+    rows = ['| decision | windows it lets close | of them right | R@100%P | R@99%P |',
+            '|---|---:|---:|---:|---:|']
+    for name, allowed in rules.items():
+        score = np.where(allowed, ratio, np.inf)
+        r100, _ = recall_at_precision(score, correct, has_pos, 1.0)
+        r99, _ = recall_at_precision(score, correct, has_pos, 0.99)
+        rows.append(f'| {name} | {int(allowed.sum())} | {int((allowed & correct).sum())} | '
+                    f'{100 * r100:.1f} | {100 * r99:.1f} |')
+    return '\n'.join(rows)
+
+
 def main() -> int:
     """Dense-verify every window's rank 1 and score the three decisions."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('results', help='vdna-pr-eval --verify --json of a Nordland part')
     p.add_argument('--part', default='val', choices=list(PARTS))
-    p.add_argument('--pairs', default='newest', choices=('newest', 'window'))
     p.add_argument('--shared', default=str(SHARED))
     p.add_argument('--out', default='')
     args = p.parse_args()
@@ -68,37 +84,28 @@ def main() -> int:
     correct = np.asarray(scores['rank1_correct'], bool)
     top1 = np.asarray(doc['per_query']['top_k_indices'])[:, 0]
     data = Path(args.shared) / 'data' / 'nordland_64x32'
-    start = PARTS[args.part]
-    n = len(ratio) + L - 1
-    files = sorted((data / 'winter').iterdir())[start:start + n]
-    summer = sorted((data / 'summer').iterdir())[start:start + n]
+    start, n = PARTS[args.part], len(ratio) + L - 1
     backbone = build_backbone(BackboneConfig(
         kind='onnx', weights=str(Path(args.shared) / 'models' / 'mobilenet_v2_1.0_224.onnx'),
         layers=[COARSE, FINE], threads=1))
-    query, ref = describe(backbone, files), describe(backbone, summer)
+    query, ref = (describe(backbone, sorted((data / season).iterdir())[start:start + n])
+                  for season in ('winter', 'summer'))
     params = DenseParams()
-    offsets = range(1) if args.pairs == 'newest' else range(L)
-    dense = np.array([any(verify_dense(query[q + L - 1 - k], ref[int(e) + L - 1 - k],
-                                       params).verified for k in offsets)
-                      for q, e in enumerate(tqdm(top1, desc='verifying', leave=False))])
-    has_pos = np.ones(len(ratio), bool)
-    rules = {'ratio (today: not verifiable, fallback)': np.ones(len(ratio), bool),
-             'dense only': dense,
-             'dense or fallback': dense | (ratio <= DEFAULT_FALLBACK_RATIO)}
-    rows = ['| decision | windows closed (any ratio) | of them right | R@100%P | R@99%P |',
-            '|---|---:|---:|---:|---:|']
-    for name, allowed in rules.items():
-        score = np.where(allowed, ratio, np.inf)
-        r100, _ = recall_at_precision(score, correct, has_pos, 1.0)
-        r99, _ = recall_at_precision(score, correct, has_pos, 0.99)
-        rows.append(f'| {name} | {int(allowed.sum())} | {int((allowed & correct).sum())} | '
-                    f'{100 * r100:.1f} | {100 * r99:.1f} |')
-    table = '\n'.join(rows)
-    text = (f'# Dense verification in the decision: Nordland {args.part} part, {args.pairs} '
-            f'pair(s)\n\n{len(ratio)} windows, rank 1 right for {100 * correct.mean():.1f} %; '
-            f'dense defaults {params}; load average {load_average()}.\n\n{table}\n\n'
-            f'Command: `python bench/study_dense_decision.py {args.results} --part {args.part} '
-            f'--pairs {args.pairs}`\n')
+    # verified[q, k]: the pair k frames before the newest of window q and of its rank 1
+    verified = np.array([[verify_dense(query[q + L - 1 - k], ref[int(e) + L - 1 - k],
+                                       params).verified for k in range(L)]
+                         for q, e in enumerate(tqdm(top1, desc='verifying', leave=False))])
+    fallback = ratio <= DEFAULT_FALLBACK_RATIO
+    rules = {'ratio alone (today: every window not verifiable)': np.ones(len(ratio), bool),
+             'dense, newest pair': verified[:, 0]}
+    for m in range(1, L + 1):
+        rules[f'dense, >= {m} of {L} pairs'] = verified.sum(1) >= m
+        rules[f'dense, >= {m} of {L} pairs, or fallback'] = (verified.sum(1) >= m) | fallback
+    text = (f'# Dense verification in the decision: Nordland {args.part} part\n\n'
+            f'{len(ratio)} windows, rank 1 right for {100 * correct.mean():.1f} %; dense '
+            f'defaults {params}; fallback ratio {DEFAULT_FALLBACK_RATIO}; load average '
+            f'{load_average()}.\n\n{_table(rules, ratio, correct)}\n\nCommand: `python '
+            f'bench/study_dense_decision.py {args.results} --part {args.part}`\n')
     print(text)
     if args.out:
         write_result(args.out, text)
