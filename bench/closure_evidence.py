@@ -48,20 +48,26 @@ def evidence_table(scores: dict) -> str:
     return '\n'.join(rows)
 
 
+def load_evidence(path: str, prog: str) -> tuple[dict, dict]:
+    """Return a results file's document and its verification block (one line if unusable)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as err:
+        raise SystemExit(f'{prog}: cannot read {path!r}: {err}')
+    scores = (doc.get('extra') or {}).get('verification') if isinstance(doc, dict) else None
+    if not isinstance(scores, dict) or 'rank1_matches' not in scores:
+        raise SystemExit(f'{prog}: {path!r} holds no per-query verification evidence; '
+                         'expected the --json of a recent vdna-pr-eval --verify')
+    return doc, scores
+
+
 def main() -> int:
     """Print (and optionally write) the evidence table of one results file."""
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('results', help='a vdna-pr-eval --verify --json file')
     p.add_argument('--out', help='also write the table here (Markdown)')
     args = p.parse_args()
-    try:
-        doc = json.loads(Path(args.results).read_text())
-    except (OSError, ValueError) as err:
-        raise SystemExit(f'closure_evidence: cannot read {args.results!r}: {err}')
-    scores = (doc.get('extra') or {}).get('verification') if isinstance(doc, dict) else None
-    if not isinstance(scores, dict) or 'rank1_matches' not in scores:
-        raise SystemExit(f'closure_evidence: {args.results!r} holds no per-query verification '
-                         'evidence; expected the --json of a recent vdna-pr-eval --verify')
+    doc, scores = load_evidence(args.results, 'closure_evidence')
     table = evidence_table(scores)
     print(table)
     if args.out:

@@ -22,7 +22,6 @@ Usage: python bench/study_dense_decision.py RESULTS.json [--part val|train] [--o
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 import sys
 
@@ -30,6 +29,7 @@ from _common import load_average, passive_openmp, SHARED, write_result
 
 passive_openmp(blas_threads='1')
 
+from closure_evidence import load_evidence  # noqa: E402 (after the thread settings)
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
@@ -78,8 +78,7 @@ def main() -> int:
     p.add_argument('--shared', default=str(SHARED))
     p.add_argument('--out', default='')
     args = p.parse_args()
-    doc = json.loads(Path(args.results).read_text())
-    scores = doc['extra']['verification']
+    doc, scores = load_evidence(args.results, 'study_dense_decision')
     ratio = np.asarray(scores['acceptance_score'], np.float64)
     correct = np.asarray(scores['rank1_correct'], bool)
     top1 = np.asarray(doc['per_query']['top_k_indices'])[:, 0]

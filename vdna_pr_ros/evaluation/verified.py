@@ -135,7 +135,8 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
     first_verified = verification['verified'][:, 0]
     ratio = score if score_name == 'ratio' else np.ones(len(score))
     closes, by_fallback = closable(verification, ratio, calibration)
-    scored = operating_precision(score, accepted, gt.contains(rows, ranked[:, 0]),
+    correct = gt.contains(rows, ranked[:, 0])
+    scored = operating_precision(score, accepted, correct,
                                  gt.has_positive, closes, score_name, (1.0, 0.99))
     offsets = verification['frame_offset'][:, 0]
     times = verification['time_ms']
@@ -159,7 +160,7 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
         'rank1_status': [str(s) for s in np.asarray(verification['status'])[:, 0]],
         'rank1_inliers': verification['inliers'][:, 0].tolist(),
         'rank1_matches': verification['matches'][:, 0].tolist(),
-        'rank1_correct': gt.contains(rows, ranked[:, 0]).tolist(),
+        'rank1_correct': np.asarray(correct, bool).tolist(),
         'accepted': np.asarray(accepted, bool).tolist(),
         'acceptance_score': np.asarray(score, np.float64).tolist(),
         'rank1_frame_offset': offsets.tolist(),
