@@ -176,9 +176,11 @@ def test_spread_check_rejects_matches_clustered_in_one_part_of_the_image():
     other[:, :3, :3] = act[:, :3, :3]
     a, b = dense_features(act, (140, 140)), dense_features(other, (140, 140))
     # a homography: on random cells a fundamental matrix also fits a few chance matches
-    loose = dense_evidence(a, b, DenseParams(model='homography', min_inliers=8, min_spread=0))
+    # (coarse grids alone: min_inliers_coarse counts)
+    loose = dense_evidence(a, b, DenseParams(model='homography', min_inliers_coarse=8,
+                                             min_spread=0))
     assert loose.status == VERIFIED and loose.inliers >= 8
-    strict = dense_evidence(a, b, DenseParams(model='homography', min_inliers=8,
+    strict = dense_evidence(a, b, DenseParams(model='homography', min_inliers_coarse=8,
                                               min_spread=0.25))
     assert strict.status == REJECTED and strict.spread < 0.25
     assert spread(np.array([[1.0, 1.0], [139.0, 139.0]]), (140, 140), 4) == 2 / 16

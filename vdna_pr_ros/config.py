@@ -376,6 +376,11 @@ class VerifyConfig:
     #: rank 1 alone, so ranks 2..top_k would cost a pair each per window for nothing (with
     #: rerank, candidates nearer in descriptor distance than the verified one are still tried).
     stop_at_verified: bool = setting(True, dynamic=True)
+    #: A best candidate verified by local features closes the loop even when the sequence
+    #: tests did not accept it (the distance gate still holds): the sequence thresholds are
+    #: calibrated for precision without verification (matching.decision). Off: accepted
+    #: and verified. The dense stage never closes this way.
+    close_unaccepted: bool = setting(True, dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
     #: window claims that the query frame k before its newest shows the map frame k before
     #: the entry's, the sequence that each earlier query window showed the map window on the
@@ -416,6 +421,29 @@ class VerifyConfig:
     #: Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared with
     #: L2 like SIFT's). Only with features: sift.
     rootsift: bool = False
+    #: Dense verification (verification.dense), the cascade's second stage: 'not_verifiable'
+    #: verifies a pair on the backbone's own activation grids when its frames are too small
+    #: for local features (min_side). Too weak to close a loop alone on such frames (far
+    #: places of one traverse reach true places' inliers, bench/results/
+    #: dense_threshold_nordland.md), it corroborates the ratio fallback: the fallback closes
+    #: only windows it verifies. 'off' leaves them to the fallback alone. Maps store the grids
+    #: only for the entries whose frames need them.
+    dense: str = setting('not_verifiable', choices=('off', 'not_verifiable'))
+    #: Dense: the backbone layer whose grid is used ('': the backbone's first, most local
+    #: layer; it must be one the backbone computes, so the node needs no extra pass).
+    dense_layer: str = ''
+    #: Dense: channels kept per grid cell, by a fixed random orthonormal projection (0: all;
+    #: all 576 of MobileNetV2's first layer: 226 kB per map entry as float16, 64: 25 kB but
+    #: 5 wrong closures in 136 on Nordland validation, bench/results/dense_storage_nordland.md).
+    dense_dims: int = setting(0, between=(0, 4096))
+    #: Dense: a candidate is verified when at least this many of its newest dense_pairs pairs
+    #: are (1: with the ratio fallback beside it, no wrong closure on either Nordland part).
+    dense_min_pairs: int = setting(1, between=(1, 1000), dynamic=True)
+    #: Dense: claimed pairs a dense decision reads, newest first (5 = L: the window's own).
+    dense_pairs: int = setting(5, between=(1, 1000), dynamic=True)
+    #: Dense: candidates the dense stage verifies, best first (1: the decision reads rank 1
+    #: alone, and a pair costs about 6 ms; the others report not_verifiable).
+    dense_top_k: int = setting(1, between=(0, 1000), dynamic=True)
     #: Dense verification (verification.dense): Lowe ratio on the backbone-grid descriptors.
     dense_ratio: float = 0.9
     #: Dense: the ratio test's second best lies farther than this many grid cells from the best.
@@ -430,9 +458,13 @@ class VerifyConfig:
     dense_ransac_px: float = 0.0
     #: Dense: inlier threshold in grid cells when dense_ransac_px is 0.
     dense_ransac_cells: float = 0.5
-    #: Dense: a pair is verified with at least this many RANSAC inliers (83: chosen on Nordland
-    #: training pairs; scenes differ, so calibrate per map: Corridor needs about 140).
+    #: Dense: a pair refined on a finer layer is verified with at least this many RANSAC
+    #: inliers (83: chosen on Nordland training pairs; scenes differ, so calibrate per map:
+    #: Corridor needs about 140).
     dense_min_inliers: int = 83
+    #: Dense: the same for a pair matched on the coarse grid alone, as in the node (44: the
+    #: fewest with which the fallback closes no wrong window of the Nordland training part).
+    dense_min_inliers_coarse: int = 44
     #: Dense: and when its inliers occupy at least this fraction of a dense_spread_grid x
     #: dense_spread_grid partition of both images.
     dense_min_spread: float = 0.25

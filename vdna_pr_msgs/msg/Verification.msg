@@ -40,3 +40,6 @@ builtin_interfaces/Time query_stamp
 # ... against the map frame that is map entry map_entry's newest frame (NO_ENTRY: not a map
 # entry's frame).
 int64 map_entry
+# The cascade's verifier that gave this outcome: orb or sift (local features), dense (the
+# backbone's activation grids, for frames too small for local features), or empty.
+string verifier

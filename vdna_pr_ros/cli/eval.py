@@ -32,6 +32,7 @@ from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import (describe_traverse, require_window, scratch_dir,
                                            traverse_windows)
 from vdna_pr_ros.verification import extractor_settings, MapFrames
+from vdna_pr_ros.verification.dense_describer import DenseDescriber, resolve_layer
 
 
 def parser() -> argparse.ArgumentParser:
@@ -121,9 +122,13 @@ def command(args: argparse.Namespace) -> int:
                         'calibration': None if calib is None else calib.source},
             matching=cfg.matching, overwrite_map=True)
         if args.verify:
+            cfg = dataclasses.replace(cfg, verify=resolve_layer(cfg.verify,
+                                                                backbone.layer_names))
+            dense = DenseDescriber.from_config(cfg.verify, backbone.layer_names, backbone)
             pairs = source_pairs(map_spec.open_frames(), cfg.verify,
-                                 window_frames(sides[0], map_len), results, query_len)
-            _verify(cfg, results, gt, query_spec, window_frames(sides[1], query_len), pairs)
+                                 window_frames(sides[0], map_len), results, query_len, dense)
+            _verify(cfg, results, gt, query_spec, window_frames(sides[1], query_len), pairs,
+                    dense=dense)
         return _report(args, results, (gt, *sides), gt)
 
 
@@ -181,20 +186,22 @@ def _evaluate_saved_map(args, cfg, query_spec, gt_spec) -> int:
         cfg = dataclasses.replace(cfg, verify=dataclasses.replace(
             cfg.verify, **extractor_settings(db.local_features.info)))
         frames = MapFrames(db)
+        backbone = parts.backbone
         _verify(cfg, results, gt, query_spec, query.window_frames,
                 lambda entry, n, speed=1.0, depth=1: frames.pairs(entry, n, speed, depth,
-                                                                  query_len), db)
+                                                                  query_len), db,
+                DenseDescriber.from_config(cfg.verify, backbone.layer_names, backbone))
     return _report(args, results, None, gt)
 
 
 def _verify(cfg, results: dict, gt, query_spec, query_windows: np.ndarray, pairs_of,
-            db: MapDatabase | None = None) -> None:
+            db: MapDatabase | None = None, dense: DenseDescriber | None = None) -> None:
     """Add ``results['extra']['verification']`` (see evaluation.verified)."""
     if cfg.verify.features == 'none':
         raise ConfigError('--verify needs local features: --local-features orb or sift')
     results['extra']['verification'] = verify_results(
         cfg.verify, cfg.node.accept_distance, results, gt, query_spec.open_frames(),
-        query_windows, pairs_of, calibration=ClosureCalibration.of_map(db))
+        query_windows, pairs_of, calibration=ClosureCalibration.of_map(db), dense=dense)
 
 
 def _report(args, results: dict, plot_inputs, gt) -> int:

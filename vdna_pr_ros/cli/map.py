@@ -23,6 +23,7 @@ from vdna_pr_ros.maps.merge import merge_maps
 from vdna_pr_ros.pipeline.assembly import assemble
 from vdna_pr_ros.pipeline.traverse import describe_traverse, require_window, scratch_dir
 from vdna_pr_ros.verification import FeatureExtractor, intrinsics_from_config
+from vdna_pr_ros.verification.dense_describer import DenseDescriber, resolve_layer
 from vdna_pr_ros.verification.offline import attach_map_features
 
 
@@ -84,8 +85,11 @@ def command(args: argparse.Namespace) -> int:
         local = 'none'
         if cfg.verify.features != 'none':  # before merging: frame indices are this source's
             k = intrinsics_from_config(cfg.verify)
+            names = parts.backbone.layer_names
+            verify = resolve_layer(cfg.verify, names)
             count = attach_map_features(db, spec.open_frames(), FeatureExtractor.from_config(
-                cfg.verify), list(k[:4]) if k else None)
+                verify), list(k[:4]) if k else None,
+                dense=DenseDescriber.from_config(verify, names, parts.backbone))
             local = f'{cfg.verify.features} for {count}/{len(db)} entries'
         db = _sessions(db, base, cfg, spec.path)
         attach_statistics(db, cfg.matching.normalisation)

@@ -125,14 +125,17 @@ def _score(score: np.ndarray, retrieved: np.ndarray, correct: np.ndarray,
 def operating_precision(score: np.ndarray, accepted: np.ndarray, best_correct: np.ndarray,
                         has_positive: np.ndarray, verified: np.ndarray | None = None,
                         score_name: str = 'score',
-                        targets: tuple[float, ...] = TARGETS) -> OperatingPrecision:
+                        targets: tuple[float, ...] = TARGETS,
+                        alone: np.ndarray | None = None) -> OperatingPrecision:
     """
     Score the node's decision on every query's best candidate.
 
     Per query (stream order): ``score`` the acceptance score (lower = surer), ``accepted`` the
     decision, ``best_correct`` whether the best candidate is a positive, ``has_positive``
     whether any entry is, ``verified`` whether the best candidate is verified (None:
-    verification off, no loop-closure score).
+    verification off, no loop-closure score), ``alone`` whether it closes the loop whatever
+    the acceptance (:func:`~vdna_pr_ros.matching.decision.loop_closure`; its score then
+    counts as below every threshold).
     """
     score = np.asarray(score, np.float64)
     accepted = np.asarray(accepted, bool)
@@ -141,6 +144,9 @@ def operating_precision(score: np.ndarray, accepted: np.ndarray, best_correct: n
     if verified is None:
         return OperatingPrecision(score_name, plain, None)
     verified = np.asarray(verified, bool)
-    closures = _score(np.where(verified, score, np.inf), loop_closure(accepted, verified),
-                      best_correct & verified, has_positive, targets)
+    alone = np.zeros(len(score), bool) if alone is None else np.asarray(alone, bool)
+    floor = (np.min(score[np.isfinite(score)]) - 1.0) if np.isfinite(score).any() else 0.0
+    closures = _score(np.where(alone, floor, np.where(verified, score, np.inf)),
+                      loop_closure(accepted, verified, alone),
+                      best_correct & (verified | alone), has_positive, targets)
     return OperatingPrecision(score_name, plain, closures)

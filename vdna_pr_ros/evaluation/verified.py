@@ -23,11 +23,12 @@ from tqdm import tqdm
 
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
-from vdna_pr_ros.matching.decision import (accept_best, ClosureCalibration,
+from vdna_pr_ros.matching.decision import (accept_best, ClosureCalibration, DENSE,
                                            verification_closes)
 from vdna_pr_ros.verification import (
     FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
     status_counts, Verifier)
+from vdna_pr_ros.verification.dense_describer import DenseDescriber
 from vdna_pr_ros.verification.offline import frames_features
 
 
@@ -54,6 +55,7 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
     verified = np.zeros((len(ranked), top), bool)
     offsets = np.full((len(ranked), top), -1, np.int64)
     rank_status = np.full((len(ranked), top), 'off', dtype=object)
+    rank_verifier = np.full((len(ranked), top), '', dtype=object)
     times = np.zeros(len(ranked))
     counts: dict[str, int] = {}
     for q in tqdm(range(len(ranked)), desc='verifying', disable=not progress, leave=False):
@@ -68,11 +70,13 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
         verified[q] = [r.verified for r in results]
         offsets[q] = [r.frame_offset if r.verified else -1 for r in results]
         rank_status[q, :len(results)] = [r.status for r in results]
+        rank_verifier[q, :len(results)] = [r.verifier for r in results]
         times[q] = sum(r.time_ms for r in results)
         for status, n in status_counts(results).items():
             counts[status] = counts.get(status, 0) + n
     return {'inliers': inliers, 'matches': matches, 'verified': verified, 'frame_offset': offsets,
-            'status': rank_status, 'time_ms': times, 'statuses': counts}
+            'status': rank_status, 'verifier': rank_verifier, 'time_ms': times,
+            'statuses': counts}
 
 
 def sequence_paths(results: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -121,23 +125,34 @@ def closable(verification: dict, ratio: np.ndarray,
     the defaults, those of a map with no calibration of its own).
     """
     calibration = calibration or ClosureCalibration.of_map(None)
-    return verification_closes(np.asarray(verification['status'])[:, 0], ratio,
-                               calibration.fallback_ratio)
+    status = np.asarray(verification['status'])[:, 0]
+    verifier = np.asarray(verification.get('verifier', np.full((len(status), 1), '')))[:, 0]
+    return verification_closes(status, ratio, calibration.fallback_ratio, verifier)
 
 
 def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
                     verification: dict, accept_distance: float, min_inliers: int,
                     precision: dict | None = None,
-                    calibration: ClosureCalibration | None = None) -> dict:
-    """Precision/recall at the operating point and recall at 100 % precision, both ways."""
+                    calibration: ClosureCalibration | None = None,
+                    verified_alone: bool = False) -> dict:
+    """
+    Precision/recall at the operating point and recall at 100 % precision, both ways.
+
+    ``verified_alone``: ``verify.close_unaccepted`` (a verified rank 1 closes whatever the
+    acceptance; offline the distance gate is not applied, as for the acceptance).
+    """
     rows = np.arange(len(ranked))
     score, accepted, score_name = _acceptance(distances, precision, accept_distance)
     first_verified = verification['verified'][:, 0]
     ratio = score if score_name == 'ratio' else np.ones(len(score))
     closes, by_fallback = closable(verification, ratio, calibration)
     correct = gt.contains(rows, ranked[:, 0])
+    rank1_verifier = np.asarray(verification.get('verifier', np.full(ranked.shape, '')))[:, 0]
+    # local features close unaccepted windows; the dense stage only corroborates the fallback
+    alone = (first_verified & ~accepted & (rank1_verifier != DENSE)) if verified_alone \
+        else None
     scored = operating_precision(score, accepted, correct,
-                                 gt.has_positive, closes, score_name, (1.0, 0.99))
+                                 gt.has_positive, closes, score_name, (1.0, 0.99), alone)
     offsets = verification['frame_offset'][:, 0]
     times = verification['time_ms']
     gate = {'accept_distance': float(accept_distance)}
@@ -148,6 +163,7 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
         'loop_closure_recall_at_99_precision': scored.loop_closures.at(0.99).recall,
         'fallback_ratio': (calibration or ClosureCalibration.of_map(None)).fallback_ratio,
         'closures_by_fallback': int(np.count_nonzero(by_fallback & accepted)),
+        'closures_unaccepted': int(np.count_nonzero(alone)) if alone is not None else 0,
         'queries': len(ranked), 'queries_with_positive': scored.accepted.point.with_positive,
         'verified_queries': int(np.count_nonzero(first_verified)),
         'verified_in_top_k': int(np.count_nonzero(verification['verified'].any(axis=1))),
@@ -158,6 +174,7 @@ def verified_scores(ranked: np.ndarray, distances: np.ndarray, gt: GroundTruth,
                                 'p95': float(np.percentile(times, 95))},
         # per query, the evidence of its rank 1 (why a window did or did not close)
         'rank1_status': [str(s) for s in np.asarray(verification['status'])[:, 0]],
+        'rank1_verifier': [str(s) for s in rank1_verifier],
         'rank1_inliers': verification['inliers'][:, 0].tolist(),
         'rank1_matches': verification['matches'][:, 0].tolist(),
         'rank1_correct': np.asarray(correct, bool).tolist(),
@@ -177,10 +194,12 @@ def format_verified(scores: dict) -> str:
         lines.append(f'{label}: R@100%P {100 * part["recall_at_100_precision"]:5.1f}  '
                      f'operating point P {100 * op["precision"]:5.1f} R {100 * op["recall"]:5.1f}'
                      f' ({op["retrieved"]} retrieved)')
-    lines.append(f'loop closures (the decision: verified, or not verifiable and ratio <= '
-                 f'{scores["fallback_ratio"]:.3f}): R@99%P '
+    lines.append(f'loop closures (the decision: verified, or not verifiable / dense-verified '
+                 f'and ratio <= {scores["fallback_ratio"]:.3f}): R@99%P '
                  f'{100 * scores["loop_closure_recall_at_99_precision"]:.1f}, '
-                 f'{scores["closures_by_fallback"]} accepted windows closed by the fallback')
+                 f'{scores["closures_by_fallback"]} accepted windows closed by the fallback, '
+                 f'{scores.get("closures_unaccepted", 0)} verified ones the sequence test '
+                 f'had not accepted')
     t = scores['verify_ms_per_query']
     lines.append(f'rank 1 verified for {scores["verified_queries"]}/{scores["queries"]} queries '
                  f'(by frame pair offset {scores["verified_by_frame_offset"]}); '
@@ -202,22 +221,25 @@ def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
     verification = verify_ranking(verifier, ranked, query_of, pairs_of,
                                   verifier.intrinsics, None, progress, speeds, depth)
     scores = verified_scores(ranked, distances, gt, verification, accept_distance,
-                             verifier.cfg.min_inliers, results.get('precision'), calibration)
+                             verifier.cfg.min_inliers, results.get('precision'), calibration,
+                             verifier.cfg.close_unaccepted)
     scores['config'] = {k: getattr(verifier.cfg, k) for k in (
         'features', 'max_features', 'max_side', 'ratio', 'mutual', 'ransac_px', 'min_inliers',
-        'top_k', 'window_pairs')}
+        'top_k', 'window_pairs', 'close_unaccepted', 'dense', 'dense_layer', 'dense_dims',
+        'dense_min_pairs', 'dense_pairs', 'dense_min_inliers_coarse')}
     return scores
 
 
 def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results: dict,
-                 query_len: int | None = None) -> ClaimedPairs:
+                 query_len: int | None = None,
+                 dense: DenseDescriber | None = None) -> ClaimedPairs:
     """
     ``pairs_of(window, n, speed, depth)`` over a map source (a frame iterable).
 
     Only the frames some candidate claims (the first ``verify.top_k`` of every query, along
     their paths) are read and described; ``map_windows`` (N, L) holds each map window's frame
     numbers, one window per frame (the map a source gives); ``query_len``: the query windows'
-    length (default the map's).
+    length (default the map's); ``dense``: the dense stage's describer (verify.dense).
     """
     top = np.asarray(results['per_query']['top_k_indices'])[:, :verify_cfg.top_k]
     speeds, depth = sequence_paths(results)
@@ -230,7 +252,7 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results:
                                                int(depth[q]), limit, query_len))
     wanted.discard(-1)
     feats = frames_features(frames, FeatureExtractor.from_config(verify_cfg),
-                            np.array(sorted(wanted), np.int64))
+                            np.array(sorted(wanted), np.int64), dense=dense)
     # the window whose newest frame a frame is (one window per frame: the map's entries)
     holder = {int(f): w for w, f in enumerate(map_windows[:, -1])}
 
@@ -243,7 +265,8 @@ def source_pairs(frames: Iterable, verify_cfg, map_windows: np.ndarray, results:
 def verify_results(verify_cfg, accept_distance: float, results: dict, gt: GroundTruth,
                    query_frames: Iterable, query_windows: np.ndarray,
                    pairs_of: ClaimedPairs, progress: bool = True,
-                   calibration: ClosureCalibration | None = None) -> dict:
+                   calibration: ClosureCalibration | None = None,
+                   dense: DenseDescriber | None = None) -> dict:
     """
     Verify an evaluation's ranking with the queries' claimed frames; return the scores.
 
@@ -251,7 +274,8 @@ def verify_results(verify_cfg, accept_distance: float, results: dict, gt: Ground
     decision where verification cannot run.
 
     ``query_frames``: the query source's frames (only the claimed ones are described);
-    ``query_windows`` (Q, L): each query window's frame numbers, in stream order.
+    ``query_windows`` (Q, L): each query window's frame numbers, in stream order;
+    ``dense``: the dense stage's describer (verify.dense).
     """
     verifier = Verifier(verify_cfg)
     _, depth = sequence_paths(results)
@@ -259,7 +283,7 @@ def verify_results(verify_cfg, accept_distance: float, results: dict, gt: Ground
     claims = [query_claim_frames(query_windows, q, int(depth[q]), limit)
               for q in range(len(query_windows))]
     wanted = np.array(sorted({f for frames in claims for f in frames if f >= 0}), np.int64)
-    feats = frames_features(query_frames, verifier.extractor, wanted, progress)
+    feats = frames_features(query_frames, verifier.extractor, wanted, progress, dense)
 
     def query_of(q: int) -> QueryFrames:
         return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])

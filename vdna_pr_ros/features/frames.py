@@ -294,16 +294,20 @@ class FrameEncoder:
         return {**calib, 'local_layer': self.local_layer, 'needs': sorted(self.needs)}
 
     def encode(self, images: Sequence[np.ndarray],
-               lap: Callable[[str], None] = lambda stage: None) -> dict:
+               lap: Callable[[str], None] = lambda stage: None,
+               layers_out: list | None = None) -> dict:
         """
         Run the backbone once on a batch; return the needed backbone features by name.
 
         ``lap(stage)`` is called after ``'backbone'`` and after ``'binning'`` so that callers
-        (the node) can time the stages.
+        (the node) can time the stages; ``layers_out``, when given, receives the backbone's
+        layers (the node's dense verification reads one of them).
         """
         if not self.runs_backbone:
             return {}
         layers = self.backbone.forward(images)
+        if layers_out is not None:
+            layers_out.extend(layers)
         lap('backbone')
         out = {}
         if self.binner is not None:

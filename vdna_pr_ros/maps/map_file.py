@@ -70,7 +70,8 @@ from vdna_pr_ros.artefacts import load_artefact, save_artefact, tensors_checksum
 from vdna_pr_ros.errors import ArtefactFormatError, ConfigError, IncompatibleArtefactError
 from vdna_pr_ros.maps.compact import CompactProjection
 from vdna_pr_ros.maps.entries import GrowingRows, LABELS, plain_config
-from vdna_pr_ros.maps.local_features import LocalFeatureStore, TENSORS as LF_TENSORS
+from vdna_pr_ros.maps.local_features import (
+    DENSE_TENSORS, LocalFeatureStore, TENSORS as LF_TENSORS)
 from vdna_pr_ros.memory.spill import chunked_rows, MappedPages
 
 LOG = logging.getLogger(__name__)
@@ -234,7 +235,8 @@ class MapFile:
         db.acceptance = dict(meta.get('acceptance') or {})
         if meta.get('local_features') is not None:
             db.local_features = LocalFeatureStore.from_payload(
-                meta['local_features'], {k: tensors[k] for k in LF_TENSORS}, n)
+                meta['local_features'],
+                {k: tensors[k] for k in (*LF_TENSORS, *DENSE_TENSORS) if k in tensors}, n)
         return db
 
 

@@ -15,9 +15,20 @@ Three pieces of evidence, in this order, each able to reject:
   too small or featureless; ``not_available``: the entry stores no features) the decision
   falls back to the sequence evidence held to a stricter ratio threshold, calibrated for
   100 % precision without verification (:class:`ClosureCalibration`, stored in the map).
+  Frames too small for local features may go through the cascade's dense stage instead
+  (verifier ``dense``): it is too weak to close a loop alone (far places of one traverse
+  reach true places' inlier counts: ``bench/results/dense_threshold_nordland.md``), so it
+  corroborates the fallback: ``verified`` by it closes when the fallback's ratio test holds
+  too, ``rejected`` by it does not close.
 
 A window is *accepted* when the first two hold and a *loop closure* (what a SLAM back-end
-should add) when it is accepted and its verification (or the fallback) holds. Every decision
+should add) when it is accepted and its verification (or the fallback) holds. With
+``verify.close_unaccepted`` a verified best candidate closes the loop even when the sequence
+test did not accept it (the distance gate, when set, still holds): the sequence thresholds are
+calibrated for precision *without* verification, and geometric verification is the stronger
+test (RTAB-Map and ORB-SLAM also close on geometric verification of a retrieved hypothesis).
+Only local features (``orb``, ``sift``) close this way; the dense stage never does (above).
+Every decision
 carries a calibrated confidence (:mod:`.confidence`) and names the evidence that decided. The
 node (:meth:`~vdna_pr_ros.pipeline.live.LivePipeline.decide_closure`), the offline evaluation
 and the scoring of live runs all decide through :func:`decide` or :func:`loop_closure`.
@@ -41,6 +52,8 @@ EVIDENCE = ('none', 'sequence', 'distance', 'verification', 'sequence_fallback')
 
 #: Verification outcomes that say nothing about the pair (the fallback decides).
 UNVERIFIABLE = ('not_verifiable', 'not_available')
+#: The cascade's dense stage: it corroborates the fallback, it never closes alone.
+DENSE = 'dense'
 
 
 @dataclass(frozen=True)
@@ -95,7 +108,8 @@ def _accept(sequence: bool | None, distance: float | None, origin: str | None,
 
 def decide(sequence: bool | None, distance: float | None, origin: str | None, gate: float,
            verification: str | None = None, ratio: float = 1.0,
-           calibration: ClosureCalibration | None = None, verifier: str = '') -> LoopDecision:
+           calibration: ClosureCalibration | None = None, verifier: str = '',
+           verified_alone: bool = False) -> LoopDecision:
     """
     Decide on one window's best candidate (evidence as in the module docstring).
 
@@ -103,39 +117,60 @@ def decide(sequence: bool | None, distance: float | None, origin: str | None, ga
     ``origin``: ``'map'`` or ``'store'``, None when the window has no candidate; ``gate``:
     ``node.accept_distance``; ``verification``: the best candidate's verification status
     (None: verification off); ``ratio``: its ratio test value; ``verifier``: the verifier
-    whose outcome that is.
+    whose outcome that is; ``verified_alone``: ``verify.close_unaccepted`` (a verified
+    candidate the sequence test rejected closes the loop).
     """
     accepted, decided_by = _accept(sequence, distance, origin, gate)
     closure, used = accepted, ''
-    if accepted and verification is not None:
+    within_gate = gate <= 0 or (distance is not None and distance <= gate)
+    if (not accepted and verified_alone and verification == 'verified'
+            and verifier != DENSE and decided_by == 'sequence'):
+        if within_gate:
+            closure, decided_by, used = True, 'verification', verifier
+        else:
+            decided_by = 'distance'
+    elif accepted and verification is not None:
         fallback = calibration.fallback_ratio if calibration is not None else 0.0
-        closes, _ = verification_closes(verification, ratio, fallback)
+        closes, by_fallback = verification_closes(verification, ratio, fallback, verifier)
         closure = bool(closes)
-        decided_by, used = (('sequence_fallback', '') if verification in UNVERIFIABLE
-                            else ('verification', verifier))
+        if verification in UNVERIFIABLE:
+            decided_by, used = 'sequence_fallback', ''
+        elif verifier == DENSE and verification == 'verified':
+            decided_by, used = 'sequence_fallback', DENSE  # corroborated by the dense stage
+        else:
+            decided_by, used = 'verification', verifier
     model = calibration.confidence if calibration is not None else None
     confidence = float(model(ratio)) if model is not None and origin is not None else math.nan
     return LoopDecision(bool(accepted), bool(closure), decided_by, used, confidence)
 
 
-def verification_closes(status, ratio, fallback_ratio: float):
+def verification_closes(status, ratio, fallback_ratio: float, verifier=''):
     """
     Return (closes, by fallback): what a verification ``status`` does to an accepted candidate.
 
-    Flags or arrays, for one window or many. ``verified`` closes; an unverifiable status
-    closes when ``ratio`` is within ``fallback_ratio``; anything else does not.
+    Flags or arrays, for one window or many (``verifier``: the verifier of each status).
+    ``verified`` closes; an unverifiable status, or ``verified`` by the dense stage, closes
+    when ``ratio`` is within ``fallback_ratio``; anything else does not.
     """
     status = np.asarray(status)
-    by_fallback = np.isin(status, UNVERIFIABLE) & (np.asarray(ratio, np.float64)
-                                                   <= fallback_ratio)
-    return (status == 'verified') | by_fallback, by_fallback
+    dense = (status == 'verified') & (np.asarray(verifier) == DENSE)
+    by_fallback = (np.isin(status, UNVERIFIABLE) | dense) & (np.asarray(ratio, np.float64)
+                                                             <= fallback_ratio)
+    return ((status == 'verified') & ~dense) | by_fallback, by_fallback
 
 
-def loop_closure(accepted, verified):
-    """Return accepted and, when ``verified`` is not None (verification on), verified."""
+def loop_closure(accepted, verified, alone=False):
+    """
+    Return accepted and, when ``verified`` is not None (verification on), verified.
+
+    ``alone``: flags of windows that close whatever the acceptance (verified, with
+    ``verify.close_unaccepted``; see :func:`decide`).
+    """
     if verified is None:
         return accepted
-    return np.logical_and(accepted, verified) if np.ndim(accepted) else accepted and verified
+    if np.ndim(accepted):
+        return np.logical_and(accepted, verified) | np.asarray(alone, bool)
+    return bool(accepted and verified) or bool(alone)
 
 
 def accept_best(distances: Sequence[float], gate: float) -> np.ndarray:

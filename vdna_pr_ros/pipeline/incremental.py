@@ -54,10 +54,13 @@ class IncrementalDescriber(StreamingDescriber):
         self.binner = IndexBinner(encoder.calibration)
         self.state = IncrementalQuantiles(encoder.calibration, seq_len, method.cfg.quantiles)
 
-    def encode(self, rgb: np.ndarray, timer: StageTimer | None = None) -> FrameBins:
+    def encode(self, rgb: np.ndarray, timer: StageTimer | None = None,
+               layers_out: list | None = None) -> FrameBins:
         """Backbone and bin indices of one frame (NaN/inf raise ActivationError)."""
         timer = timer or StageTimer()
         layers = self.encoder.backbone.forward([rgb])
+        if layers_out is not None:
+            layers_out.extend(layers)
         timer.lap('backbone')
         frame = self.binner.bin_frame(layers)
         timer.lap('binning')

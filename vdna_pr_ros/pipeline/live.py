@@ -22,6 +22,7 @@ from collections import deque
 import dataclasses
 import logging
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -30,6 +31,7 @@ from vdna_pr_ros.config import Config
 from vdna_pr_ros.errors import ConfigError
 from vdna_pr_ros.maps.build import compat_subset
 from vdna_pr_ros.maps.domain_stats import DomainStats
+from vdna_pr_ros.maps.local_features import GridDescriptors
 from vdna_pr_ros.maps.map_record import calibrated_ratio, stored_statistics
 from vdna_pr_ros.maps.settings import merge_with_map
 from vdna_pr_ros.matching.acceptance import Decision
@@ -44,10 +46,19 @@ from vdna_pr_ros.pipeline.streaming import StageTimer
 from vdna_pr_ros.pipeline.window_result import (
     AcceptanceSummary, MatchingSummary, Result, VerificationSummary)
 from vdna_pr_ros.verification import claimed_frames, Verifier
+from vdna_pr_ros.verification.dense_describer import DenseDescriber, resolve_layer
 
 LOG = logging.getLogger(__name__)
 #: Thumbnail size (width, height) kept per online entry for ~/match_image.
 THUMB = (160, 120)
+
+
+@dataclasses.dataclass
+class EncodedFrame:
+    """A frame's backbone features and, for a frame too small for local features, its grid."""
+
+    features: Any
+    grid: GridDescriptors | None = None
 
 
 def adopt_map_settings(cfg: Config, stored: LiveMap) -> Config:
@@ -130,9 +141,11 @@ class LivePipeline:
         verify = self.cfg.verify
         if not verify.enabled or verify.features == 'none':
             return None
-        verify = map_verify_config(verify, self.map.db, self.map.path)
+        verify = map_verify_config(resolve_layer(verify, self.backbone.layer_names),
+                                   self.map.db, self.map.path)
         self.cfg = dataclasses.replace(self.cfg, verify=verify)
-        return LiveVerification(verify, self.map)
+        return LiveVerification(verify, self.map, DenseDescriber.from_config(
+            verify, self.backbone.layer_names))
 
     @property
     def verifier(self) -> Verifier | None:
@@ -210,15 +223,26 @@ class LivePipeline:
         First half of :meth:`process`: the backbone and binning of one frame.
 
         It reads no window or map state, so the node runs it on its own thread, the next
-        frame's backbone beside this frame's :meth:`process_encoded`.
+        frame's backbone beside this frame's :meth:`process_encoded`. A frame too small for
+        local features comes back as an :class:`EncodedFrame` with its dense grid, taken
+        from the same backbone pass (``verify.dense``).
         """
-        return self.describer.encode(rgb, timer)
+        dense = self.verification.dense if self.verification is not None else None
+        size = (int(rgb.shape[1]), int(rgb.shape[0]))
+        if dense is None or not dense.wanted(self.verifier.extractor, size):
+            return self.describer.encode(rgb, timer)
+        layers: list = []
+        features = self.describer.encode(rgb, timer, layers)
+        return EncodedFrame(features, dense.from_layers(layers, self.backbone.layer_names,
+                                                        [size])[0])
 
     def process_encoded(self, frame, rgb: np.ndarray, stamp_ns: int,
                         pose: np.ndarray | None = None,
                         timer: StageTimer | None = None) -> Result | None:
         """Second half of :meth:`process`: window, descriptor, search, add (stamp order)."""
         timer = timer or StageTimer()
+        if isinstance(frame, EncodedFrame):
+            frame = frame.features
         resets = sum(self.describer.window.resets.values())
         desc, _ = self.describer.push_encoded(frame, stamp_ns, timer)
         if sum(self.describer.window.resets.values()) != resets:
@@ -269,14 +293,16 @@ class LivePipeline:
     def decide_closure(self, result: Result) -> LoopDecision:
         """Return the loop-closure decision on ``result``'s best candidate (after verification)."""
         best = result.candidates[0] if result.candidates else {}
-        status = None
+        status, verifier = None, self.cfg.verify.features
         if self.verification is not None:
-            status = (best.get('verification') or {}).get('status', 'off')
+            check = best.get('verification') or {}
+            status, verifier = check.get('status', 'off'), check.get('verifier') or verifier
         decision = result.decision
         made = decide(None if decision is None else decision.accepted, best.get('distance'),
                       best.get('origin'), self.cfg.node.accept_distance, status,
                       1.0 if decision is None else decision.ratio, self.closure_calibration,
-                      self.cfg.verify.features)
+                      # a re-ranked rank 1 was not the sequence's: it needs the acceptance
+                      verifier, self.cfg.verify.close_unaccepted and not result.reranked)
         if made.accepted and not result.accepted:  # re-ranked: rank 1 is another entry now
             made = dataclasses.replace(made, accepted=False, loop_closure=False,
                                        decided_by='verification')

@@ -18,6 +18,7 @@ from vdna_pr_ros.pipeline.window_result import Result, VerificationSummary
 from vdna_pr_ros.verification import (
     EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames,
     MapPairs, QueryFrames, rerank, Verifier)
+from vdna_pr_ros.verification.dense_describer import DenseDescriber
 
 LOG = logging.getLogger(__name__)
 
@@ -43,10 +44,16 @@ def map_verify_config(verify: VerifyConfig, db: MapDatabase | None,
 class LiveVerification:
     """The verifier of a live map (not thread-safe: the runner serialises map access)."""
 
-    def __init__(self, verify: VerifyConfig, live_map) -> None:
-        """Verify against ``live_map`` (a :class:`~vdna_pr_ros.pipeline.live_map.LiveMap`)."""
+    def __init__(self, verify: VerifyConfig, live_map,
+                 dense: DenseDescriber | None = None) -> None:
+        """
+        Verify against ``live_map`` (a :class:`~vdna_pr_ros.pipeline.live_map.LiveMap`).
+
+        ``dense``: the describer of the cascade's dense stage (None: off).
+        """
         self.cfg = verify
         self.map = live_map
+        self.dense = dense
         self.verifier = Verifier(verify)
         self._map_frames: MapFrames | None = None
 

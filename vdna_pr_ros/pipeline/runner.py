@@ -189,7 +189,7 @@ class LiveRunner:
 
     def _process(self, frame: Frame, features: Any, timer: StageTimer) -> None:
         if self.verify is not None:
-            self.verify.keep_image(frame)
+            self.verify.keep_image(frame, getattr(features, 'grid', None))
         node = self.cfg.node
         with self._lock:
             resets = self.pipeline.resets()

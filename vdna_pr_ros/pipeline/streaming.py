@@ -24,9 +24,10 @@ from vdna_pr_ros.features.windows import StreamingWindow
 from vdna_pr_ros.methods import Method
 
 
-def encode_frame(encoder: FrameEncoder, rgb: np.ndarray, lap=lambda stage: None) -> dict:
+def encode_frame(encoder: FrameEncoder, rgb: np.ndarray, lap=lambda stage: None,
+                 layers_out: list | None = None) -> dict:
     """One frame through ``encoder``: :meth:`FrameEncoder.encode` of ``[rgb]``, timed."""
-    return encoder.encode([rgb], lap)
+    return encoder.encode([rgb], lap, layers_out)
 
 
 class StageTimer:
@@ -65,14 +66,16 @@ class StreamingDescriber:
         self.method = method
         self.window = StreamingWindow(seq_len, max_gap_ns)
 
-    def encode(self, rgb: np.ndarray, timer: StageTimer | None = None) -> dict:
+    def encode(self, rgb: np.ndarray, timer: StageTimer | None = None,
+               layers_out: list | None = None) -> dict:
         """
         Return one frame's features (backbone and binning; thumbnails when needed).
 
         Raises :class:`~vdna_pr_ros.errors.ActivationError` on NaN/inf activations.
+        ``layers_out``, when given, receives the backbone's layers.
         """
         timer = timer or StageTimer()
-        out = encode_frame(self.encoder, rgb, timer.lap)
+        out = encode_frame(self.encoder, rgb, timer.lap, layers_out)
         frame = {name: value[0] for name, value in out.items()}
         if 'pooled' in frame and not torch.isfinite(frame['pooled']).all():
             raise ActivationError('pooled activations contain NaN or inf; frame skipped')

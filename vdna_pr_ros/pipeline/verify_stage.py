@@ -19,12 +19,14 @@ from __future__ import annotations
 
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
+import dataclasses
 import threading
 import time
 from typing import Callable
 
 import numpy as np
 
+from vdna_pr_ros.maps.local_features import GridDescriptors
 from vdna_pr_ros.pipeline.live import LivePipeline
 from vdna_pr_ros.pipeline.run_records import Frame, VerifyJob
 from vdna_pr_ros.pipeline.run_stats import RateLimitedLog, Stats
@@ -51,6 +53,8 @@ class VerifyStage:
         cfg = pipeline.cfg
         self._recent: deque[tuple[int, np.ndarray]] = deque(maxlen=cfg.vdna.seq_len)
         self._features = FeatureCache(cfg.matching.sequence_length + 2 * cfg.vdna.seq_len)
+        # dense grids of frames too small for local features, from the backbone pass
+        self._grids = FeatureCache(self._features.size)
         self.intrinsics: Intrinsics | None = None
         self.generation = 0  # bumped when stamps go backwards (frame keys are reused)
         self._slot = LatestSlot()
@@ -75,9 +79,15 @@ class VerifyStage:
         if self._describer is not None:
             self._describer.shutdown(wait=False, cancel_futures=True)
 
-    def keep_image(self, frame: Frame) -> None:
-        """Hold ``frame``'s image while it is in the window; threaded, start describing it."""
+    def keep_image(self, frame: Frame, grid: GridDescriptors | None = None) -> None:
+        """
+        Hold ``frame``'s image while it is in the window; threaded, start describing it.
+
+        ``grid``: the frame's dense grid when it is too small for local features.
+        """
         self._recent.append((frame.stamp_ns, frame.rgb))
+        if grid is not None:
+            self._grids.put(frame.stamp_ns, grid)
         if self._describer is not None and not self._stop.is_set():
             self._features.put_pending(frame.stamp_ns,
                                        self._describer.submit(self._describe, frame.rgb))
@@ -100,6 +110,7 @@ class VerifyStage:
         """Drop the query frames' features and pair outcomes, which are keyed by stamp."""
         self.generation += 1
         self._features.clear()
+        self._grids.clear()
         self.pipeline.verifier.memo.clear()
 
     def hand_over(self, frame: Frame, result: Result, map_info: dict,
@@ -135,7 +146,8 @@ class VerifyStage:
         start = time.monotonic()
         job.timer.lap('verify_wait')
         pipeline = self.pipeline
-        query = QueryFrames(pipeline.verifier.extractor, job.frames, self._features)
+        query = QueryFrames(pipeline.verifier.extractor, job.frames, self._features,
+                            self._grids)
         if job.result.added_entry is not None and len(query):
             with self._lock:
                 pipeline.verification.attach(job.result.added_entry, query.features(0))
@@ -167,6 +179,9 @@ class VerifyStage:
             query = self._features.get(job.frame.stamp_ns)
             if query is None:
                 query = self.pipeline.verifier.extractor.extract(job.frame.rgb)
+            grid = self._grids.get(job.frame.stamp_ns)
+            if grid is not None and query.dense is None:
+                query = dataclasses.replace(query, dense=grid)
             self._features.put(job.frame.stamp_ns, query)
             with self._lock:
                 self.pipeline.verification.attach(job.result.added_entry, query)

@@ -100,7 +100,11 @@ Field meanings:
   ``map_entry`` is the map entry whose newest frame that map frame is (``entry`` itself at
   offset 0; null when that frame is not a map entry's). ``relative_pose`` relates those two
   frames: a back-end adds the loop constraint between the query frame ``query_stamp_ns`` and
-  the map entry ``map_entry``.
+  the map entry ``map_entry``. ``verifier`` (optional): the cascade's verifier that gave the
+  outcome, ``orb``/``sift`` or ``dense`` (frames too small for local features verified on the
+  backbone's activation grids, ``verify.dense``: then verified means at least
+  ``verify.dense_min_pairs`` of the newest ``verify.dense_pairs`` pairs are, and the pair
+  reported is the newest of them; no ``relative_pose``).
 * ``verification`` (new in v2): the settings, whether candidates were re-ranked (verified
   first, by inliers; otherwise by distance) and whether the first candidate is verified
   (``verified``: what a SLAM back-end should require before adding a loop constraint).
@@ -167,7 +171,8 @@ _VERIFICATION = {
                    'relative_pose': _RELATIVE_POSE,
                    'frame_offset': {'type': 'integer', 'minimum': 0},
                    'map_entry': {'type': ['integer', 'null'], 'minimum': 0},
-                   'query_stamp_ns': {'type': ['integer', 'null']}}}
+                   'query_stamp_ns': {'type': ['integer', 'null']},
+                   'verifier': {'enum': ['', 'orb', 'sift', 'dense']}}}
 _CANDIDATE = {
     'type': 'object',
     'required': ['rank', 'entry', 'stamp_ns', 'distance', 'sequence_score', 'speed', 'accepted',

@@ -62,7 +62,8 @@ def verification_msg(check: dict) -> Verification:
     msg = Verification(status=check['status'], verified=bool(check['verified']),
                        matches=int(check['matches']), inliers=int(check['inliers']),
                        inlier_ratio=float(check['inlier_ratio']), model=check['model'] or '',
-                       frame_offset=int(check['frame_offset']))
+                       frame_offset=int(check['frame_offset']),
+                       verifier=check.get('verifier', ''))
     pose = check['relative_pose']
     msg.has_relative_pose = pose is not None
     if pose is not None:
@@ -87,7 +88,8 @@ def verification_dict(msg: Verification) -> dict:
             'inliers': msg.inliers, 'inlier_ratio': msg.inlier_ratio,
             'model': msg.model or None, 'relative_pose': pose, 'frame_offset': msg.frame_offset,
             'map_entry': None if msg.map_entry == Verification.NO_ENTRY else msg.map_entry,
-            'query_stamp_ns': time_to_ns(msg.query_stamp) if msg.has_query_stamp else None}
+            'query_stamp_ns': time_to_ns(msg.query_stamp) if msg.has_query_stamp else None,
+            'verifier': msg.verifier}
 
 
 def _candidate_msg(c: dict) -> PlaceCandidate:

@@ -77,6 +77,17 @@ class DenseFeatures:
     #: all-zero), or None.
     fine: np.ndarray | None = None
 
+    @classmethod
+    def from_cells(cls, descriptors: np.ndarray, cells: np.ndarray, grid: tuple[int, int],
+                   size: tuple[int, int]) -> 'DenseFeatures':
+        """Rebuild stored features: unit rows of the kept ``cells`` of a ``grid``."""
+        rows, cols = np.divmod(np.asarray(cells, np.int64), int(grid[1]))
+        points = np.stack([(cols + 0.5) * (size[0] / grid[1]),
+                           (rows + 0.5) * (size[1] / grid[0])], axis=1).astype(np.float32)
+        return cls(np.asarray(descriptors, np.float32), points.reshape(-1, 2),
+                   np.asarray(cells, np.int64), (int(grid[0]), int(grid[1])),
+                   (int(size[0]), int(size[1])))
+
     def __len__(self) -> int:
         """Return the number of coarse cells with a descriptor."""
         return int(self.descriptors.shape[0])
@@ -113,6 +124,7 @@ class DenseParams:
     min_inliers: int = _DEFAULTS.dense_min_inliers
     min_spread: float = _DEFAULTS.dense_min_spread
     spread_grid: int = _DEFAULTS.dense_spread_grid
+    min_inliers_coarse: int = _DEFAULTS.dense_min_inliers_coarse
 
     def __post_init__(self) -> None:
         """Reject settings that cannot work, naming the field."""
@@ -124,7 +136,8 @@ class DenseParams:
         if self.ransac_px < 0 or self.ransac_cells <= 0:
             raise ConfigError(f'verify.dense_ransac_px {self.ransac_px} must be >= 0 and '
                               f'verify.dense_ransac_cells {self.ransac_cells} > 0')
-        if self.min_inliers < 1 or self.spread_grid < 1 or not 0 <= self.min_spread <= 1:
+        if (min(self.min_inliers, self.min_inliers_coarse) < 1 or self.spread_grid < 1
+                or not 0 <= self.min_spread <= 1):
             raise ConfigError(f'dense verification: min_inliers {self.min_inliers} and '
                               f'spread_grid {self.spread_grid} must be >= 1, min_spread '
                               f'{self.min_spread} in [0, 1]')
@@ -135,7 +148,11 @@ class DenseParams:
         return cls(cfg.dense_ratio, cfg.mutual, cfg.dense_ratio_radius, cfg.dense_refine,
                    cfg.dense_model, cfg.dense_ransac_px, cfg.dense_ransac_cells,
                    cfg.ransac_iters, cls.confidence, cfg.dense_min_inliers,
-                   cfg.dense_min_spread, cfg.dense_spread_grid)
+                   cfg.dense_min_spread, cfg.dense_spread_grid, cfg.dense_min_inliers_coarse)
+
+    def needed_inliers(self, refined: bool) -> int:
+        """Return the inliers a pair needs, refined on a finer layer or on the coarse grid."""
+        return self.min_inliers if refined else self.min_inliers_coarse
 
 
 @dataclass(frozen=True)
@@ -393,7 +410,7 @@ def dense_evidence(query: DenseFeatures, cand: DenseFeatures,
     n_in = int(inl.sum())
     occupied = min(spread(pq[inl], query.size, params.spread_grid),
                    spread(pc[inl], cand.size, params.spread_grid))
-    ok = n_in >= params.min_inliers and occupied >= params.min_spread
+    ok = n_in >= params.needed_inliers(refined) and occupied >= params.min_spread
     return done(VERIFIED if ok else REJECTED, matches=len(pq), coarse_matches=coarse,
                 inliers=n_in, spread=occupied, threshold_px=threshold, refined=refined,
                 query_points=pq[inl], cand_points=pc[inl])

@@ -40,7 +40,7 @@ def check_kind(kind: str) -> str:
 #: one was made with (the image-side options came later and are recorded only when on).
 EXTRACTOR_KEYS = {'features': None, 'max_features': None, 'max_side': None, 'min_side': None,
                   'clahe': False, 'clahe_clip': 2.0, 'clahe_tiles': 8, 'upsample_to': 0,
-                  'rootsift': False}
+                  'rootsift': False, 'dense_layer': '', 'dense_dims': 0}
 
 
 def extractor_settings(info: dict) -> dict:
@@ -54,11 +54,14 @@ class FeatureExtractor:
 
     def __init__(self, kind: str = 'orb', max_features: int = 1000, max_side: int = 640,
                  min_side: int = 96, clahe: bool = False, clahe_clip: float = 2.0,
-                 clahe_tiles: int = 8, upsample_to: int = 0, rootsift: bool = False) -> None:
+                 clahe_tiles: int = 8, upsample_to: int = 0, rootsift: bool = False,
+                 dense: dict | None = None) -> None:
         """
         Create the OpenCV detector; images with a side below ``min_side`` get no features.
 
         ``min_side`` is checked on the frame before any upsampling (``upsample_to``).
+        ``dense``: the dense stage's settings (``DenseDescriber.describe``) when frames too
+        small for local features carry a dense grid too; recorded with the map's features.
         """
         self.kind = check_kind(kind)
         if max_features < 1 or max_side < 1 or min_side < 1:
@@ -77,6 +80,7 @@ class FeatureExtractor:
         self.clahe_clip, self.clahe_tiles = float(clahe_clip), int(clahe_tiles)
         self._clahe = (cv2.createCLAHE(clipLimit=clahe_clip, tileGridSize=(clahe_tiles,) * 2)
                        if clahe else None)
+        self.dense = dict(dense) if dense else None
         self.bytes, self.norm = KINDS[kind]
         self._detector = (cv2.ORB_create(nfeatures=max_features) if kind == 'orb'
                           else cv2.SIFT_create(nfeatures=max_features))
@@ -84,8 +88,11 @@ class FeatureExtractor:
     @classmethod
     def from_config(cls, cfg) -> 'FeatureExtractor':
         """Build from a :class:`~vdna_pr_ros.config.VerifyConfig`."""
+        dense = None
+        if cfg.dense_layer:  # resolved for a backbone (or fixed by a map's features)
+            dense = {'dense_layer': cfg.dense_layer, 'dense_dims': cfg.dense_dims}
         return cls(cfg.features, cfg.max_features, cfg.max_side, cfg.min_side, cfg.clahe,
-                   cfg.clahe_clip, cfg.clahe_tiles, cfg.upsample_to, cfg.rootsift)
+                   cfg.clahe_clip, cfg.clahe_tiles, cfg.upsample_to, cfg.rootsift, dense)
 
     def describe(self) -> dict:
         """Return what a map file records to check that its features are comparable."""
@@ -99,6 +106,8 @@ class FeatureExtractor:
             info['upsample_to'] = self.upsample_to
         if self.rootsift:
             info['rootsift'] = True
+        if self.dense:
+            info.update(self.dense)
         return info
 
     def upsample_scale(self, width: int, height: int) -> float:

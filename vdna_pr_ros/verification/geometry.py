@@ -74,6 +74,9 @@ class PairResult:
     map_entry: int | None = None
     #: The key of that query frame (the node: its header stamp in ns; None: unknown).
     query_key: int | None = None
+    #: The cascade's verifier that gave this outcome: the local features' kind (orb, sift)
+    #: or dense ('' when none ran).
+    verifier: str = ''
 
     @property
     def verified(self) -> bool:
@@ -97,7 +100,8 @@ class PairResult:
                 'model': self.model or None, 'relative_pose': pose,
                 'frame_offset': int(self.frame_offset),
                 'map_entry': None if self.map_entry is None else int(self.map_entry),
-                'query_stamp_ns': None if self.query_key is None else int(self.query_key)}
+                'query_stamp_ns': None if self.query_key is None else int(self.query_key),
+                'verifier': self.verifier}
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,11 @@ pair per candidate and window; :func:`rerank` puts
 verified candidates first, each group in descriptor order. Verification is a yes/no test of a
 place hypothesis, as in RTAB-Map and ORB-SLAM, not a similarity: the inlier count grows with
 texture and view overlap, so the most-inliers candidate can be a neighbouring place.
+
+The cascade: a pair whose frames are too small for local features (``not_verifiable``) is
+verified on the frames' dense grids instead when both carry one (``verify.dense``,
+:mod:`.dense`); one grid pair can agree by chance, so a candidate is verified by the dense
+stage only when ``verify.dense_min_pairs`` of its newest ``verify.dense_pairs`` pairs are.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import time
 from typing import Callable, Sequence
 
 from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.verification.dense import DenseFeatures, DenseParams, verify_dense
 from vdna_pr_ros.verification.features import FeatureExtractor
 from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
@@ -86,6 +92,7 @@ class Verifier:
         self.extractor = FeatureExtractor.from_config(cfg)
         self.params = GeometryParams.from_config(cfg, self.extractor.norm)
         self.intrinsics = intrinsics_from_config(cfg)
+        self.dense = DenseParams.from_config(cfg) if cfg.dense != 'off' else None
         self.memo = PairMemo()
 
     def verify(self, query: QueryFrames, entries: Sequence[int],
@@ -123,7 +130,7 @@ class Verifier:
                 continue
             t0 = time.perf_counter()
             result = self._candidate(query, pairs_of(int(entry), n_pairs)[:n_pairs], k_query,
-                                     k_map, deadline)
+                                     k_map, deadline, rank < self.cfg.dense_top_k)
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
@@ -149,33 +156,72 @@ class Verifier:
                            budget_ms)
 
     def _candidate(self, query: QueryFrames, pairs: MapPairs, k_query: Intrinsics | None,
-                   k_map: Intrinsics | None, deadline: float | None) -> PairResult:
+                   k_map: Intrinsics | None, deadline: float | None,
+                   dense: bool = True) -> PairResult:
         best = PairResult(NOT_AVAILABLE)
+        agreeing: list[PairResult] = []  # dense-verified pairs among the newest dense_pairs
         for k, (held, cand) in enumerate(pairs):  # verify() cut them to the query's frames
             if k and deadline is not None and time.perf_counter() >= deadline:
                 break
-            query_key = query.key(k)
-            key = (query_key, int(held)) if held is not None and query_key is not None else None
-            result = self.memo.get(key) if key is not None else None
-            if result is None:
-                result = self._pair(query.features(k) if cand is not None else None, cand,
-                                    k_query, k_map)
-                if key is not None:
-                    self.memo.put(key, result)
-            result.frame_offset, result.map_entry, result.query_key = k, held, query_key
-            if result.verified:
+            if k >= self.cfg.dense_pairs and (agreeing or best.verifier == 'dense'):
+                break  # dense pairs past the newest dense_pairs do not count
+            result = self._pair_of(query, k, held, cand, k_query, k_map, dense)
+            if result.verified and result.verifier != 'dense':
                 return result
+            if result.verified:
+                agreeing.append(result)
+                if len(agreeing) >= self.cfg.dense_min_pairs:
+                    return agreeing[0]  # the newest of the agreeing pairs
+                result = dataclasses.replace(result, status=REJECTED)  # not enough, yet
             if _rank(result) > _rank(best):
                 best = result
         return best
 
+    def _pair_of(self, query: QueryFrames, k: int, held: int | None,
+                 cand: LocalFeatures | None, k_query: Intrinsics | None,
+                 k_map: Intrinsics | None, dense: bool = True) -> PairResult:
+        """
+        Outcome of the claimed pair ``k`` (remembered by query frame key and map entry).
+
+        ``dense``: whether the dense stage may run on it (else such a pair is not verifiable).
+        """
+        query_key = query.key(k)
+        key = (query_key, int(held)) if held is not None and query_key is not None else None
+        result = self.memo.get(key) if key is not None else None
+        if result is not None and result.verifier == 'dense' and not dense:
+            result = PairResult(NOT_VERIFIABLE)
+        if result is None:
+            result = self._pair(query.features(k) if cand is not None else None, cand,
+                                k_query, k_map, dense)
+            if key is not None and result.status != NOT_VERIFIABLE:
+                self.memo.put(key, result)
+        result.frame_offset, result.map_entry, result.query_key = k, held, query_key
+        return result
+
     def _pair(self, query: LocalFeatures | None, cand: LocalFeatures | None,
-              k_query: Intrinsics | None, k_map: Intrinsics | None) -> PairResult:
+              k_query: Intrinsics | None, k_map: Intrinsics | None,
+              dense: bool = True) -> PairResult:
         if cand is None or query is None:
             return PairResult(NOT_AVAILABLE)
-        if len(query) == 0 and not self.extractor.verifiable(*query.size):
+        if any(len(f) == 0 and not self.extractor.verifiable(*f.size) for f in (query, cand)):
+            return self._dense_pair(query, cand) if dense else PairResult(NOT_VERIFIABLE)
+        result = verify_pair(query, cand, self.params, k_query, k_map)
+        result.verifier = self.cfg.features
+        return result
+
+    def _dense_pair(self, query: LocalFeatures, cand: LocalFeatures) -> PairResult:
+        """Verify a pair too small for local features on dense grids (the cascade's stage 2)."""
+        if self.dense is None or query.dense is None or cand.dense is None:
             return PairResult(NOT_VERIFIABLE)
-        return verify_pair(query, cand, self.params, k_query, k_map)
+        result = verify_dense(_dense(query), _dense(cand), self.dense)
+        result.verifier = 'dense'
+        return result
+
+
+def _dense(features: LocalFeatures) -> DenseFeatures:
+    """Return the dense features of a frame's stored grid."""
+    grid = features.dense
+    return DenseFeatures.from_cells(grid.descriptors, grid.cells, grid.grid, features.size)
 
 
 def _rank(result: PairResult) -> tuple[int, int, int]:

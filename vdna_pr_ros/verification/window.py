@@ -25,12 +25,13 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from concurrent.futures import Future
+import dataclasses
 import threading
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from vdna_pr_ros.maps.local_features import LocalFeatures
+from vdna_pr_ros.maps.local_features import GridDescriptors, LocalFeatures
 from vdna_pr_ros.verification.features import FeatureExtractor
 
 #: (map entry or None, its stored features or None), newest frame first.
@@ -149,11 +150,18 @@ class QueryFrames:
     """Claimed query frames newest first: ``(key, RGB image, LocalFeatures or None)`` each."""
 
     def __init__(self, extractor: FeatureExtractor, frames: Sequence[tuple[int, Any]],
-                 cache: FeatureCache | None = None) -> None:
-        """Wrap ``frames``; images are described by ``extractor`` when first needed."""
+                 cache: FeatureCache | None = None,
+                 dense: Mapping[int, GridDescriptors | None] | None = None) -> None:
+        """
+        Wrap ``frames``; images are described by ``extractor`` when first needed.
+
+        ``dense``: the dense grids of frames too small for local features, by key (the
+        node takes them out of the backbone pass); they join those frames' features.
+        """
         self.extractor = extractor
         self.frames = list(frames)
         self.cache = cache if cache is not None else FeatureCache(max(1, len(self.frames)))
+        self.dense = dense if dense is not None else {}
 
     @classmethod
     def from_features(cls, frames: Sequence[tuple[int, LocalFeatures]]) -> 'QueryFrames':
@@ -192,6 +200,10 @@ class QueryFrames:
             found = self.extractor.extract(item)
             if key is not None:
                 self.cache.put(key, found)
+        grid = self.dense.get(key) if key is not None and found is not None else None
+        if grid is not None and found.dense is None:
+            found = dataclasses.replace(found, dense=grid)
+            self.cache.put(key, found)
         return found
 
 
