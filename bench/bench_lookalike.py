@@ -18,6 +18,12 @@ pair (the default, up to D + L - 1 = 29). Far-away candidates must never verify;
 show how far the fundamental-matrix test reaches along a route (it checks that two views
 overlap, not that they are within the ground truth's +-2 frames).
 
+The third table tests the cascade's dense stage (``verify.dense``: frames too small for ORB,
+verified on the backbone's first-layer grid), one pair at a time, the stage's weakest use:
+Nordland winter 64x32 against the day_right frames shrunk to 64x32, and day_left shrunk the
+same way against them (pairs more than ``--far`` frames away must not verify). In the node the
+stage only corroborates the ratio fallback (``vdna_pr_ros.matching.decision``).
+
 Usage: python bench/bench_lookalike.py [--shared ../shared] [--queries 20] [--upscale 10]
        [--offsets 3 6 12 25 50] [--out bench/results/lookalike.md]
 """
@@ -33,12 +39,16 @@ import cv2
 import numpy as np
 
 
-from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
+from vdna_pr_ros.backbones import build_backbone  # noqa: E402
+from vdna_pr_ros.config import BackboneConfig, MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.verification import (  # noqa: E402
     path_frames, QueryFrames, status_counts, Verifier)
+from vdna_pr_ros.verification.dense_describer import DenseDescriber, resolve_layer  # noqa: E402
 
 SEQ_LEN = 5
+#: The dense stage's test frames: Nordland's size.
+TINY = (64, 32)
 
 
 def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
@@ -58,6 +68,44 @@ def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
         best = max([best] + [r.inliers for r in results])
         most = max([most] + [r.matches for r in results])
     return counts, len(queries) * len(maps), best, most
+
+
+def dense_table(shared: Path, queries: dict, far: int) -> str:
+    """Rows of the dense stage's look-alike test: 64x32 queries vs day_right at 64x32."""
+    backbone = build_backbone(BackboneConfig(
+        kind='onnx', weights=str(shared.parent / 'models' / 'mobilenet_v2_1.0_224.onnx'),
+        threads=1))
+    cfg = resolve_layer(dataclass_copy(VerifyConfig(), top_k=10**6, dense_top_k=10**6),
+                        backbone.layer_names)
+    verifier = Verifier(cfg)
+    describer = DenseDescriber.from_config(cfg, backbone.layer_names, backbone)
+
+    def describe(rgb: np.ndarray):
+        tiny = cv2.resize(rgb, TINY, interpolation=cv2.INTER_AREA)
+        return describer.join(verifier.extractor, verifier.extractor.extract(tiny), tiny)
+    gp = shared / 'gardens_point'
+    maps = {j: describe(read_image_file(gp / 'day_right' / f'Image{j:03d}.jpg'))
+            for j in range(200)}
+    rows = []
+    for label, (images, where) in queries.items():
+        counts: dict[str, int] = {}
+        best = 0
+        for q, rgb in enumerate(images):
+            results = verifier.verify_newest(describe(rgb), list(maps), maps.get, budget_ms=0)
+            for status, n in status_counts(results).items():
+                counts[status] = counts.get(status, 0) + n
+            if where is not None:
+                away = sum(r.verified and abs(j - where[q]) > far
+                           for j, r in zip(maps, results))
+                counts['verified_far'] = counts.get('verified_far', 0) + int(away)
+            best = max([best] + [r.inliers for r in results])
+        rows.append(f'| {label} | {len(images)} | {len(images) * len(maps)} | '
+                    f'{counts.get("verified", 0)} | {best} | {counts} |')
+    return ('| queries vs the 200 day_right frames at 64x32, dense stage, one pair | '
+            'queries | pairs | verified pairs | most inliers | statuses |\n'
+            '|---|---:|---:|---:|---:|---|\n' + '\n'.join(rows)
+            + f'\n\ndense stage: {cfg.dense_layer}, {cfg.dense_min_inliers_coarse} inliers, '
+            f'spread {cfg.dense_min_spread}')
 
 
 def wrong_hypotheses(cfg: VerifyConfig, queries: list, maps: dict, offsets: list[int],
@@ -139,6 +187,10 @@ def main() -> int:
                 for i in range(200)]
     offsets = sorted({o * sign for o in args.offsets for sign in (-1, 1)})
     hypotheses = hypothesis_table(cfg, day_left, maps, offsets)
+    dense = dense_table(shared, {
+        'Nordland winter 64x32 (another place)': (small, None),
+        f'Gardens Point day_left at 64x32 (verified_far: > {args.far} frames away)':
+            (same, places)}, args.far)
     load = load_average()
     table = ('| queries vs the 200 Gardens Point day_right frames | queries | pairs | '
              'verified pairs | most matches | most inliers | statuses |\n'
@@ -146,7 +198,7 @@ def main() -> int:
              + '\n'.join(rows)
              + '\n\nOff-place candidates of every day_left window with a full sequence (D = '
              f'{MatchingConfig().sequence_length}, L = {SEQ_LEN}) at speeds 0.8 / 1 / 1.25, '
-             'verified:\n\n' + hypotheses
+             'verified:\n\n' + hypotheses + '\n\n' + dense
              + f'\n\nmin_inliers {cfg.min_inliers}, {cfg.max_features} '
              f'{cfg.features.upper()} features; load average {load}')
     print(table)

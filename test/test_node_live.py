@@ -264,7 +264,8 @@ def test_typed_messages_carry_the_json_documents(shared_map, typed_run):
         got = typed_messages.closure_dict(msg)
         doc = by_stamp[got['stamp_ns']]
         block, best = doc['loop_closure'], doc['candidates'][0]
-        assert block['loop_closure'] and doc['accepted']
+        # accepted, or verified by ORB without the acceptance (verify.close_unaccepted)
+        assert block['loop_closure'] and (doc['accepted'] or block['decided_by'] == 'verification')
         for key in ('query_stamp_ns', 'map_entry', 'map_stamp_ns', 'frame_offset', 'origin',
                     'decided_by', 'verifier', 'confidence'):
             assert got[key] == block[key], key

@@ -129,15 +129,18 @@ def test_close_saves_the_online_map(walk_twice, tmp_path):
     assert len(db) == len(outputs) == N - L + 1
 
 
-@pytest.mark.parametrize('side, status, decided_by', [
-    ((160, 120), 'verified', 'verification'),  # verifiable: the verifier decides
-    ((64, 32), 'not_verifiable', 'sequence_fallback'),  # too small: the stricter ratio does
+@pytest.mark.parametrize('side, dense, status, decided_by, verifier', [
+    ((160, 120), 'not_verifiable', 'verified', 'verification', 'orb'),  # ORB decides
+    # too small for ORB: the stricter ratio decides, corroborated by the dense stage ...
+    ((64, 32), 'not_verifiable', 'verified', 'sequence_fallback', 'dense'),
+    ((64, 32), 'off', 'not_verifiable', 'sequence_fallback', ''),  # ... or alone
 ])
-def test_every_window_gets_one_decision_with_its_evidence(side, status, decided_by, tmp_path):
+def test_every_window_gets_one_decision_with_its_evidence(side, dense, status, decided_by,
+                                                          verifier, tmp_path):
     walk = route(N, seed=21, width=side[0], height=side[1])
     calib = tiny_calibration(tmp_path / 'calib.pt', walk[:8])
     cfg = online_config(calib)
-    cfg.verify.enabled, cfg.verify.min_inliers = True, 8
+    cfg.verify.enabled, cfg.verify.min_inliers, cfg.verify.dense = True, 8, dense
     outputs, _ = run(cfg, walk + walk)
     revisits = [o for o in outputs if o.result.stamp_ns >= T0 + (N + L - 1) * PERIOD]
     for out in outputs:
@@ -145,14 +148,16 @@ def test_every_window_gets_one_decision_with_its_evidence(side, status, decided_
         assert made is not None
         if out.result.candidates:  # a confidence whenever there is a best candidate
             assert 0.0 <= made.confidence <= 1.0
-        assert made.loop_closure == (made.accepted and made.decided_by in (
+        # accepted, or verified by ORB alone (verify.close_unaccepted)
+        assert made.loop_closure == (made.decided_by in (
             'verification', 'sequence_fallback') and (
-                out.verified or made.decided_by == 'sequence_fallback'))
+                out.verified or made.decided_by == 'sequence_fallback') and (
+                made.accepted or (out.verified and made.decided_by == 'verification')))
     closed = [o for o in revisits if o.result.closure.loop_closure]
     assert len(closed) >= len(revisits) // 2, [o.result.closure for o in revisits]
     for out in closed:
         best = out.result.candidates[0]
         assert best['verification']['status'] == status
         assert out.result.closure.decided_by == decided_by
-        assert out.result.closure.verifier == ('orb' if status == 'verified' else '')
+        assert out.result.closure.verifier == verifier
         assert best['stamp_ns'] == out.result.stamp_ns - N * PERIOD  # the same place

@@ -41,6 +41,7 @@ from vdna_pr_ros.evaluation.verified import source_pairs, verify_results
 from vdna_pr_ros.features.windows import TraverseWindows
 from vdna_pr_ros.methods import build_method, Method
 from vdna_pr_ros.pipeline.traverse import windows_of
+from vdna_pr_ros.verification.dense_describer import DenseDescriber, resolve_layer
 
 LOG = logging.getLogger(__name__)
 
@@ -73,9 +74,16 @@ class DatasetBench:
     """Per-dataset state: built and map-fitted methods, finished cells, shared descriptors."""
 
     def __init__(self, run: DatasetRun, top_k: int, config: Config | None = None,
-                 window_rule: str = DEFAULT_WINDOW_RULE) -> None:
-        """Start with nothing built; ``config`` gives the matching and verify sections."""
+                 window_rule: str = DEFAULT_WINDOW_RULE, backbone: Backbone | None = None,
+                 ) -> None:
+        """
+        Start with nothing built; ``config`` gives the matching and verify sections.
+
+        ``backbone``: the dense stage's (verify.dense; None: frames too small for local
+        features stay not verifiable).
+        """
         self.run, self.top_k, self.window_rule = run, top_k, window_rule
+        self.backbone = backbone
         self.config = config or Config()
         self.meta = run.calibration.meta()
         self._methods: dict[tuple, Method | VdnaPrError] = {}
@@ -192,11 +200,16 @@ class DatasetBench:
             raise ConfigError('pipeline verified needs verify.enabled and local features '
                               '(verify.features orb or sift)')
         ds = self.run.spec
+        dense = None
+        if self.backbone is not None:
+            names = self.backbone.layer_names
+            verify = resolve_layer(verify, names)
+            dense = DenseDescriber.from_config(verify, names, self.backbone)
         pairs = source_pairs(_positions(ds.map, ds), verify, window_frames(sides[0], map_len),
-                             results, query_len)
+                             results, query_len, dense)
         return verify_results(verify, self.config.node.accept_distance, results, gt,
                               _positions(ds.query, ds), window_frames(sides[1], query_len),
-                              pairs)
+                              pairs, dense=dense)
 
 
 def _positions(path: str, ds) -> Iterator:
@@ -300,7 +313,7 @@ def run_benchmark(spec: BenchSpec, datasets: list[str] | None = None,
         except VdnaPrError as err:
             _failed_dataset(spec, results, ds, err)
             continue
-        bench = DatasetBench(run, spec.top_k, spec.config, spec.window_rule)
+        bench = DatasetBench(run, spec.top_k, spec.config, spec.window_rule, backbone)
         results['datasets'][ds.name] = _dataset_info(run, spec.window_rule)
         results['table'][ds.name] = table_rows(spec, bench,
                                                Path(spec.out_dir) / 'results' / slug(ds.name))

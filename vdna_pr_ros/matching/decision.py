@@ -78,7 +78,8 @@ class LoopDecision:
     """Whether a window's best candidate is accepted and a loop closure, and what decided."""
 
     accepted: bool
-    #: Accepted and, with verification on, verified.
+    #: Accepted and, with verification on, verified (or verified by local features alone with
+    #: verify.close_unaccepted; for tiny frames the fallback, corroborated by the dense stage).
     loop_closure: bool
     #: One of :data:`EVIDENCE` ('none': there was no candidate).
     decided_by: str

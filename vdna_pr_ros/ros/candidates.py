@@ -111,7 +111,8 @@ Field meanings:
 
 * ``loop_closure`` (new in v5): the loop-closure decision on the window
   (:class:`~vdna_pr_ros.matching.decision.LoopDecision`): ``loop_closure`` (accepted and, with
-  verification on, verified: a SLAM back-end adds these), ``decided_by`` (one of
+  verification on, verified, as ``vdna_pr_ros.matching.decision`` details: a SLAM back-end
+  adds these), ``decided_by`` (one of
   :data:`~vdna_pr_ros.matching.decision.EVIDENCE`), ``verifier`` (``''`` when none counted),
   ``confidence`` (calibrated probability in [0, 1]; null while the map carries no
   calibration). For a loop closure it also names the two frames the constraint joins (null
