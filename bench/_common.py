@@ -56,6 +56,23 @@ def load_average(sep: str = ' / ') -> str:
     return sep.join(f'{v:.2f}' for v in os.getloadavg())
 
 
+def mobilenet(shared: str | Path, layers: Sequence[str] | None = None):
+    """Return the shared MobileNetV2 ONNX backbone (default layers, or ``layers``), 1 thread."""
+    from vdna_pr_ros.backbones import build_backbone  # after passive_openmp (numpy, torch)
+    from vdna_pr_ros.config import BackboneConfig
+    weights = Path(shared) / 'models' / 'mobilenet_v2_1.0_224.onnx'
+    return build_backbone(BackboneConfig(kind='onnx', weights=str(weights),
+                                         layers=list(layers or []), threads=1))
+
+
+def publish(text: str, out: str | Path | None) -> int:
+    """Print ``text`` and write it to ``out`` when given; return 0, the script's exit code."""
+    print(text)
+    if out:
+        write_result(out, text)
+    return 0
+
+
 def write_result(path: str | Path, text: str) -> Path:
     """Write ``text`` to ``path`` (folders created, one trailing newline); return the path."""
     path = Path(path)

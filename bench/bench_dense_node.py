@@ -22,7 +22,7 @@ import logging
 from pathlib import Path
 import sys
 
-from _common import load_average, passive_openmp, SHARED, write_result
+from _common import load_average, passive_openmp, publish, SHARED
 
 passive_openmp()
 
@@ -105,10 +105,7 @@ def main() -> int:
             f"the winter frames, in order through the node's code path (`run_in_order`, no "
             f'time budget); right: within +-1 frame. Load average {load_average()}.\n\n'
             + '\n'.join(rows) + '\n\nCommand: `python bench/bench_dense_node.py`\n')
-    print(text)
-    if args.out:
-        write_result(args.out, text)
-    return 0
+    return publish(text, args.out)
 
 
 if __name__ == '__main__':

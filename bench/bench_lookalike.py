@@ -34,13 +34,12 @@ import argparse
 from pathlib import Path
 import sys
 
-from _common import load_average, SHARED, write_result
+from _common import load_average, mobilenet, SHARED, write_result
 import cv2
 import numpy as np
 
 
-from vdna_pr_ros.backbones import build_backbone  # noqa: E402
-from vdna_pr_ros.config import BackboneConfig, MatchingConfig, VerifyConfig  # noqa: E402
+from vdna_pr_ros.config import MatchingConfig, VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.verification import (  # noqa: E402
     path_frames, QueryFrames, status_counts, Verifier)
@@ -72,10 +71,9 @@ def run(verifier: Verifier, queries: list[np.ndarray], maps: dict, places=None,
 
 def dense_table(shared: Path, queries: dict, far: int) -> str:
     """Rows of the dense stage's look-alike test: 64x32 queries vs day_right at 64x32."""
-    backbone = build_backbone(BackboneConfig(
-        kind='onnx', weights=str(shared.parent / 'models' / 'mobilenet_v2_1.0_224.onnx'),
-        threads=1))
-    cfg = resolve_layer(dataclass_copy(VerifyConfig(), top_k=10**6, dense_top_k=10**6),
+    backbone = mobilenet(shared.parent)
+    cfg = resolve_layer(dataclass_copy(VerifyConfig(), top_k=10**6, dense_top_k=10**6,
+                                       stop_at_verified=False),
                         backbone.layer_names)
     verifier = Verifier(cfg)
     describer = DenseDescriber.from_config(cfg, backbone.layer_names, backbone)
@@ -161,7 +159,7 @@ def main() -> int:
     args = p.parse_args()
     shared = Path(args.shared) / 'data'
     cfg = VerifyConfig()
-    verifier = Verifier(dataclass_copy(cfg, top_k=10**6))
+    verifier = Verifier(dataclass_copy(cfg, top_k=10**6, stop_at_verified=False))
     gp = shared / 'gardens_point'
     maps = {j: verifier.extractor.extract(read_image_file(gp / 'day_right' / f'Image{j:03d}.jpg'))
             for j in range(200)}

@@ -62,10 +62,10 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
         closure = out.result.closure
         right = best is not None and abs((best['stamp_ns'] - T0) // period - i) <= tol
         rows.append((i, closure.loop_closure, closure.accepted, right, str(closure.decided_by)))
-        if closure.accepted and not right:
+        if (closure.accepted or closure.loop_closure) and not right:
             wrong.append(f'  - revisit frame {i} -> map frame '
                          f'{(best["stamp_ns"] - T0) // period}: loop closure '
-                         f'{closure.loop_closure}, inliers '
+                         f'{closure.loop_closure}, accepted {closure.accepted}, inliers '
                          f'{(best.get("verification") or {}).get("inliers")}, ratio '
                          f'{out.result.decision.ratio:.3f}, path speed {best["speed"]:.2f}')
     i, closed, accepted, right, by = (np.array(c) for c in zip(*rows))
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
              f'revisit windows), {res["correct_closures"]} correct; first at revisit frame '
              f'{res["first_closure_frame"]}; decided by {res["decided_by"]}',
              f'- accepted: {res["accepted"]}, {res["accepted_wrong"]} of them wrong (beyond '
-             f'+-{args.tolerance} frames)', *res['wrong'], '',
+             f'+-{args.tolerance} frames); accepted or closed and wrong:', *res['wrong'], '',
              f'Command: `python bench/bench_online_loop.py {" ".join(argv or sys.argv[1:])}`']
     print('\n'.join(lines))
     if args.out:

@@ -24,7 +24,7 @@ import argparse
 from pathlib import Path
 import sys
 
-from _common import load_average, passive_openmp, SHARED, write_result
+from _common import load_average, mobilenet, passive_openmp, publish, SHARED
 
 passive_openmp(blas_threads='1')
 
@@ -32,8 +32,6 @@ from closure_evidence import load_evidence  # noqa: E402 (after the thread setti
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from vdna_pr_ros.backbones import build_backbone  # noqa: E402
-from vdna_pr_ros.config import BackboneConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.verification import dense_evidence, dense_features_batch, DenseParams  # noqa
 from vdna_pr_ros.verification.dense_describer import projection  # noqa: E402
@@ -120,9 +118,7 @@ def main() -> int:
     p.add_argument('--out', default='')
     args = p.parse_args()
     data = Path(args.shared) / 'data' / 'nordland_64x32'
-    backbone = build_backbone(BackboneConfig(
-        kind='onnx', weights=str(Path(args.shared) / 'models' / 'mobilenet_v2_1.0_224.onnx'),
-        layers=[COARSE, FINE], threads=1))
+    backbone = mobilenet(args.shared, [COARSE, FINE])
     train, c_train = part_evidence(backbone, data, args.train, 'train')
     val, c_val = part_evidence(backbone, data, args.val, 'val')
     spread = DenseParams().min_spread
@@ -146,10 +142,7 @@ def main() -> int:
             f'(every window has a true place). Load average {load_average()}.\n\n'
             + '\n'.join(rows)
             + f'\n\nCommand: `python bench/study_dense_storage.py {args.train} {args.val}`\n')
-    print(text)
-    if args.out:
-        write_result(args.out, text)
-    return 0
+    return publish(text, args.out)
 
 
 if __name__ == '__main__':

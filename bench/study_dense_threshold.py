@@ -31,15 +31,15 @@ import json
 from pathlib import Path
 import sys
 
-from _common import load_average, passive_openmp, SHARED, write_result
+from _common import load_average, mobilenet, passive_openmp, publish, SHARED
 
 passive_openmp(blas_threads='1')
 
 import numpy as np  # noqa: E402
+from study_dense_storage import closes  # noqa: E402 (a window closes: m pairs at t)
 from tqdm import tqdm  # noqa: E402
 
-from vdna_pr_ros.backbones import build_backbone  # noqa: E402
-from vdna_pr_ros.config import BackboneConfig, VerifyConfig  # noqa: E402
+from vdna_pr_ros.config import VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.maps.local_features import LocalFeatures  # noqa: E402
 from vdna_pr_ros.maps.map_record import DEFAULT_FALLBACK_RATIO  # noqa: E402
@@ -75,11 +75,6 @@ def window_evidence(query: list, ref: list, pairs: list[tuple[int, int]],
     return out
 
 
-def closes(ev: np.ndarray, m: int, t: int, spread: float) -> np.ndarray:
-    """Windows with at least ``m`` pairs of >= ``t`` inliers and the spread."""
-    return ((ev[..., 0] >= t) & (ev[..., 1] >= spread)).sum(1) >= m
-
-
 def far_pairs(n: int, rng) -> list[tuple[int, int]]:
     """(q, e) newest frames of windows 30..300 frames apart within ``n`` frames."""
     out = []
@@ -111,7 +106,7 @@ def rule_rows(parts: dict, spread: float, rules: list[tuple[int, int]]) -> list[
     table: dict[str, list[str]] = {}
     for part, r in parts.items():
         fallback = r['accepted'] & (r['ratio'] <= DEFAULT_FALLBACK_RATIO)
-        named = {'ratio fallback alone (today)': fallback}
+        named = {'ratio fallback alone (verify.dense off)': fallback}
         for m, t in rules:
             dense = closes(r['ev'], m, t, spread)
             named[f'dense alone, >= {m} of 5 at {t}'] = dense
@@ -139,9 +134,7 @@ def main() -> int:
     p.add_argument('--out', default='')
     args = p.parse_args()
     data = Path(args.shared) / 'data' / 'nordland_64x32'
-    backbone = build_backbone(BackboneConfig(
-        kind='onnx', weights=str(Path(args.shared) / 'models' / 'mobilenet_v2_1.0_224.onnx'),
-        threads=1))
+    backbone = mobilenet(args.shared)
     cfg = resolve_layer(VerifyConfig(), backbone.layer_names)
     describer = DenseDescriber.from_config(cfg, backbone.layer_names, backbone)
     params = DenseParams.from_config(cfg)
@@ -191,10 +184,7 @@ def main() -> int:
             f'--model {params.model} --cells {params.ransac_cells}'
             + (f' --results {" ".join(args.results)} --rules {args.rules}' if rank1 else '')
             + '`\n')
-    print(text)
-    if args.out:
-        write_result(args.out, text)
-    return 0
+    return publish(text, args.out)
 
 
 if __name__ == '__main__':
