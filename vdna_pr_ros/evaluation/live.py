@@ -179,11 +179,13 @@ def score_documents(docs: Sequence[dict], gt: GroundTruth) -> OperatingPrecision
         correct[rows] = gt.contains(np.array(rows, np.int64), best)
     # the documents say whether the node verifies; loop closures are scored only then
     checked = any(docs[i]['verification']['enabled'] for i in rows)
-    # a loop closure is the node's decision (verified, or the fallback where it cannot verify)
-    closes = [d['loop_closure']['loop_closure'] for d in docs]
+    # a loop closure is the node's decision (verified, or the fallback where it cannot verify;
+    # ORB-verified windows close unaccepted too: verify.close_unaccepted)
+    closes = np.array([d['loop_closure']['loop_closure'] for d in docs], bool)
+    accepted = np.array([d['accepted'] for d in docs], bool)
     return operating_precision(
-        [d['acceptance']['ratio'] for d in docs], [d['accepted'] for d in docs], correct,
-        gt.has_positive, closes if checked else None, 'ratio', (1.0,))
+        [d['acceptance']['ratio'] for d in docs], accepted, correct, gt.has_positive,
+        closes if checked else None, 'ratio', (1.0,), closes & ~accepted if checked else None)
 
 
 def summarise(run: LiveRun, frame_of: dict[int, int], map_frames: np.ndarray,
