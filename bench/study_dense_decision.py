@@ -25,7 +25,7 @@ import argparse
 from pathlib import Path
 import sys
 
-from _common import load_average, passive_openmp, SHARED, write_result
+from _common import load_average, mobilenet, passive_openmp, publish, SHARED
 
 passive_openmp(blas_threads='1')
 
@@ -33,8 +33,6 @@ from closure_evidence import load_evidence  # noqa: E402 (after the thread setti
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from vdna_pr_ros.backbones import build_backbone  # noqa: E402
-from vdna_pr_ros.config import BackboneConfig  # noqa: E402
 from vdna_pr_ros.evaluation.operating import recall_at_precision  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.maps.map_record import DEFAULT_FALLBACK_RATIO  # noqa: E402
@@ -84,9 +82,7 @@ def main() -> int:
     top1 = np.asarray(doc['per_query']['top_k_indices'])[:, 0]
     data = Path(args.shared) / 'data' / 'nordland_64x32'
     start, n = PARTS[args.part], len(ratio) + L - 1
-    backbone = build_backbone(BackboneConfig(
-        kind='onnx', weights=str(Path(args.shared) / 'models' / 'mobilenet_v2_1.0_224.onnx'),
-        layers=[COARSE, FINE], threads=1))
+    backbone = mobilenet(args.shared, [COARSE, FINE])
     query, ref = (describe(backbone, sorted((data / season).iterdir())[start:start + n])
                   for season in ('winter', 'summer'))
     params = DenseParams()
@@ -105,10 +101,7 @@ def main() -> int:
             f'defaults {params}; fallback ratio {DEFAULT_FALLBACK_RATIO}; load average '
             f'{load_average()}.\n\n{_table(rules, ratio, correct)}\n\nCommand: `python '
             f'bench/study_dense_decision.py {args.results} --part {args.part}`\n')
-    print(text)
-    if args.out:
-        write_result(args.out, text)
-    return 0
+    return publish(text, args.out)
 
 
 if __name__ == '__main__':
