@@ -50,8 +50,23 @@ def calibration(path: Path, source: Path, backbone: str) -> Path:
     return path
 
 
+def joined_pair(out, entry_stamp: dict[int, int]) -> tuple[int, int] | None:
+    """Stamps of the frames a loop closure joins: its verifying pair (the LoopClosure's)."""
+    check = out.result.candidates[0].get('verification') or {}
+    if check.get('query_stamp_ns') is None or check.get('map_entry') not in entry_stamp:
+        return None
+    return int(check['query_stamp_ns']), entry_stamp[int(check['map_entry'])]
+
+
 def score(outputs, n_ref: int, period: int, tol: int) -> dict:
-    """Loop closures of the revisit windows: how many, how many right, the first one."""
+    """
+    Loop closures of the revisit windows: how many, how many right, the first one.
+
+    Rank 1 is judged by the window's newest frame, a loop closure by the two frames it joins
+    (what a back-end receives): both within ``tol`` frames of the ground truth.
+    """
+    entry_stamp = {out.result.added_entry: out.result.stamp_ns for out in outputs
+                   if out.result.added_entry is not None}
     rows, wrong = [], []
     for out in outputs:
         k = (out.result.stamp_ns - T0) // period
@@ -61,17 +76,25 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
         best = out.result.candidates[0] if out.result.candidates else None
         closure = out.result.closure
         right = best is not None and abs((best['stamp_ns'] - T0) // period - i) <= tol
-        rows.append((i, closure.loop_closure, closure.accepted, right, str(closure.decided_by)))
-        if (closure.accepted or closure.loop_closure) and not right:
+        pair = joined_pair(out, entry_stamp) if closure.loop_closure else None
+        if pair is not None:
+            q, m = ((stamp - T0) // period for stamp in pair)
+            joins = f'joins revisit frame {q - n_ref} to map frame {m}'
+            closed_right = abs(q - n_ref - m) <= tol
+        else:
+            joins, closed_right = 'joins newest frames', right
+        rows.append((i, closure.loop_closure, closure.accepted, right, closed_right,
+                     str(closure.decided_by)))
+        if (closure.accepted and not right) or (closure.loop_closure and not closed_right):
             wrong.append(f'  - revisit frame {i} -> map frame '
                          f'{(best["stamp_ns"] - T0) // period}: loop closure '
-                         f'{closure.loop_closure}, accepted {closure.accepted}, inliers '
-                         f'{(best.get("verification") or {}).get("inliers")}, ratio '
+                         f'{closure.loop_closure} ({joins}), accepted {closure.accepted}, '
+                         f'inliers {(best.get("verification") or {}).get("inliers")}, ratio '
                          f'{out.result.decision.ratio:.3f}, path speed {best["speed"]:.2f}')
-    i, closed, accepted, right, by = (np.array(c) for c in zip(*rows))
+    i, closed, accepted, right, closed_right, by = (np.array(c) for c in zip(*rows))
     first = int(i[closed].min()) if closed.any() else None
     return {'revisit_windows': len(rows), 'closures': int(closed.sum()),
-            'correct_closures': int((closed & right).sum()),
+            'correct_closures': int((closed & closed_right).sum()),
             'accepted': int(accepted.sum()), 'accepted_wrong': int((accepted & ~right).sum()),
             'first_closure_frame': first, 'rank1_right': int(right.sum()),
             'decided_by': {str(k): int(((by == k) & closed).sum()) for k in set(by[closed])},
@@ -116,10 +139,12 @@ def main(argv: list[str] | None = None) -> int:
              f'{" ".join(args.set) or "none (defaults)"}', '',
              f'- revisit windows: {n}; rank 1 right: {res["rank1_right"]}',
              f'- loop closures: {res["closures"]} ({100 * res["closures"] / n:.1f} % of the '
-             f'revisit windows), {res["correct_closures"]} correct; first at revisit frame '
+             f'revisit windows), {res["correct_closures"]} correct (the frames they join within '
+             f'+-{args.tolerance}); first at revisit frame '
              f'{res["first_closure_frame"]}; decided by {res["decided_by"]}',
              f'- accepted: {res["accepted"]}, {res["accepted_wrong"]} of them wrong (beyond '
-             f'+-{args.tolerance} frames); accepted or closed and wrong:', *res['wrong'], '',
+             f'+-{args.tolerance} frames of the newest); wrong closures or accepted wrong:',
+             *res['wrong'], '',
              f'Command: `python bench/bench_online_loop.py {" ".join(argv or sys.argv[1:])}`']
     print('\n'.join(lines))
     if args.out:

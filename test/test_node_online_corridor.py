@@ -6,8 +6,9 @@ mode (no prebuilt map; calibration from Gardens Point ``day_right``, domain rang
 revisit begins at the trajectory's first place, where sequence paths run before the map's first
 entry: the node must close most revisit windows, from the first few on, and publish each as a
 ``LoopClosure``. Ground truth: query frame i shows ref frames i-2 .. i+2 (``ground_truth.csv``);
-the verifier checks that two views overlap, so a closure may land a frame further along a
-self-similar corridor (bench/results/online_loop.md), never farther.
+a closure is judged by the two frames it joins (its verified pair, localised:
+``verify.localise_radius``). Views overlap over a few frames of a self-similar corridor, so a
+closure may land a frame beyond the tolerance (bench/results/online_loop.md), never farther.
 """
 
 from __future__ import annotations
@@ -17,10 +18,17 @@ from node_support import image_msgs, RunningNode, T0
 
 from vdna_pr_ros.cli import calibrate as calibrate_cli
 from vdna_pr_ros.io.images import read_image_file
+from vdna_pr_ros.ros.typed_messages import closure_dict
 
 PERIOD = 500_000_000
 FRAMES = 111
 L = 5
+
+
+def joined_off(closure: dict) -> int:
+    """Frames between the revisit frame and the map frame a LoopClosure joins."""
+    query = (closure['query_stamp_ns'] - T0) // PERIOD - FRAMES
+    return abs((closure['map_stamp_ns'] - T0) // PERIOD - query)
 
 
 def test_corridor_online_stream_closes_its_loop_from_the_start(tmp_path, monkeypatch):
@@ -46,12 +54,15 @@ def test_corridor_online_stream_closes_its_loop_from_the_start(tmp_path, monkeyp
         if i >= L - 1:  # a window of revisit frames only
             revisit[i] = doc
     closed = {i: d for i, d in revisit.items() if d['loop_closure']['loop_closure']}
-    off = {i: abs((d['candidates'][0]['stamp_ns'] - T0) // PERIOD - i) for i, d in closed.items()}
+    joined = [closure_dict(c) for c in closures]
+    off = {(c['stamp_ns'] - T0) // PERIOD - FRAMES: joined_off(c) for c in joined
+           if (c['stamp_ns'] - T0) // PERIOD - FRAMES in closed}
     print(f'{len(closed)} of {len(revisit)} revisit windows closed, first at revisit frame '
           f'{min(closed, default=None)}; frames off: {sorted(off.values())}')
     assert len(closed) >= 0.8 * len(revisit)
     assert min(closed) <= 15  # the return to the trajectory's start closes early
-    assert max(off.values()) <= 3 and sum(v <= 2 for v in off.values()) >= 0.9 * len(off)
+    assert len(off) == len(closed)
+    assert max(off.values()) <= 3 and sum(v <= 2 for v in off.values()) >= 0.95 * len(off)
     # every decided window went out as a LoopClosure, none other
     assert len(closures) == sum(d['loop_closure']['loop_closure'] for d in docs)
     assert all(c.decided_by == 'verification' and 0 <= c.confidence <= 1 for c in closures)

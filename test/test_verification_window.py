@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from conftest import require_shared
 import numpy as np
 from test_verification import plane_view, rotation, texture
 
 from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.verified import verified_scores
+from vdna_pr_ros.io.images import read_image_file
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.verification import (
     claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames, NOT_AVAILABLE,
@@ -213,3 +215,41 @@ def test_claims_keep_their_positions_when_map_and_query_windows_differ():
     db.extend(np.zeros((n, 4), np.float32), stamps, source='a')
     held = [e for e, _ in MapFrames(db).pairs(10, 100, speed=1.0, depth=3, query_len=4)]
     assert held == [10, 9, None, None, None, None]
+
+
+def test_map_frames_neighbours_stay_in_their_traverse_and_below_the_limit():
+    ex = FeatureExtractor()
+    db = MapDatabase(4, 1)
+    db.extend(np.zeros((6, 4), np.float32), np.arange(6)[:, None] + 100, source='a')
+    db.extend(np.zeros((3, 4), np.float32), np.arange(3)[:, None] + 100, source='b')
+    frames = MapFrames(db)
+    assert frames.neighbours(4, 2) == []  # no stored features: nothing to localise on
+    blank = ex.extract(np.full((120, 160, 3), 128, np.uint8))
+    db.attach_local_features(ex.describe(), {i: blank for i in range(len(db))})
+    assert [e for e, _ in frames.neighbours(4, 2)] == [5, 3, 2]  # entry 6 is traverse b
+    assert [e for e, _ in frames.neighbours(4, 2, limit=5)] == [3, 2]  # the search's bound
+    assert [e for e, _ in frames.neighbours(7, 1)] == [8, 6]
+
+
+def test_a_verified_pair_is_localised_to_the_centre_of_its_neighbours_inliers():
+    corridor = require_shared('data', 'corridor')
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    ref = {j: ex.extract(read_image_file(corridor / 'ref' / f'{j:07d}.jpg'))
+           for j in range(59, 67)}
+    query = QueryFrames(ex, [(1061, read_image_file(corridor / 'query' / '0000061.jpg'))])
+    # the path claims map frame 64 for query frame 61: verified, but 3 frames off (+-2 true)
+    claimed = [(64, ref[64])]
+
+    def neighbours(entry, radius):
+        return [(j, ref[j]) for s in range(1, radius + 1) for j in (entry + s, entry - s)
+                if j in ref]
+
+    (kept,) = verifier.verify(query, [64], lambda e, n: claimed, budget_ms=0)
+    assert kept.verified and kept.map_entry == 64  # no neighbours given: the claim
+    (moved,) = verifier.verify(query, [64], lambda e, n: claimed, budget_ms=0,
+                               neighbours_of=neighbours)
+    assert moved.verified and 59 <= moved.map_entry <= 63 and moved.frame_offset == 0
+    (off,) = Verifier(VerifyConfig(localise_radius=0)).verify(
+        query, [64], lambda e, n: claimed, budget_ms=0, neighbours_of=neighbours)
+    assert off.map_entry == 64

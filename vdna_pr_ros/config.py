@@ -381,6 +381,12 @@ class VerifyConfig:
     #: calibrated for precision without verification (matching.decision). Off: accepted
     #: and verified. The dense stage never closes this way.
     close_unaccepted: bool = setting(True, dynamic=True)
+    #: Localise a verified pair: its query frame is also tried against the map entries up to
+    #: this many places on either side of the claimed one (that the search could return),
+    #: and the pair becomes the one with the most inliers. A window's VDNA pools its L frames
+    #: blind to their order, so a path localises the newest frame only to about half a
+    #: window (L // 2 = 2 for L = 5). 0: the claimed pair.
+    localise_radius: int = setting(2, between=(0, 100), dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
     #: window claims that the query frame k before its newest shows the map frame k before
     #: the entry's, the sequence that each earlier query window showed the map window on the

@@ -17,7 +17,7 @@ from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.pipeline.window_result import Result, VerificationSummary
 from vdna_pr_ros.verification import (
     EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames,
-    MapPairs, QueryFrames, rerank, Verifier)
+    MapPairs, Neighbours, QueryFrames, rerank, Verifier)
 from vdna_pr_ros.verification.dense_describer import DenseDescriber
 
 LOG = logging.getLogger(__name__)
@@ -84,15 +84,26 @@ class LiveVerification:
                 if c['origin'] != 'store' and c['entry'] < len(db) else []
                 for c in candidates]
 
+    def neighbours(self, entry: int, radius: int, limit: int) -> MapPairs:
+        """Return the entries a verified pair may be localised to (``MapFrames.neighbours``)."""
+        if self._map_frames is None or self._map_frames.db is not self.map.db:
+            return []
+        return self._map_frames.neighbours(entry, radius, limit)
+
     def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
-               intrinsics: Intrinsics | None, budget_ms: float | None = None) -> None:
-        """Verify ``result``'s candidates in place (adds ``verification``; may re-rank)."""
+               intrinsics: Intrinsics | None, budget_ms: float | None = None,
+               neighbours_of: Neighbours | None = None) -> None:
+        """
+        Verify ``result``'s candidates in place (adds ``verification``; may re-rank).
+
+        ``neighbours_of``: where a verified pair may be localised (None: not localised).
+        """
         # re-ranking puts the nearest verified candidate first: nearer ones are still tried
         distances = [c['distance'] for c in result.candidates] if self.cfg.rerank else None
         outcomes = self.verifier.verify(query, range(len(result.candidates)),
                                         lambda i, n: pairs[i][:n] if i < len(pairs) else [],
                                         intrinsics, self._map_intrinsics(), budget_ms,
-                                        distances)
+                                        distances, neighbours_of)
         for cand, outcome in zip(result.candidates, outcomes):
             cand['verification'] = outcome.to_dict()
         if self.cfg.rerank and any(o.verified for o in outcomes):

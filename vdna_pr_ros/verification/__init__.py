@@ -20,7 +20,7 @@ from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, STATUSES, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.verifier import (
-    intrinsics_from_config, PairMemo, rerank, status_counts, Verifier)
+    intrinsics_from_config, Neighbours, PairMemo, rerank, status_counts, Verifier)
 from vdna_pr_ros.verification.window import (
     claimed_frames, FeatureCache, map_claim_frames, MapFrames, MapPairs, path_frames,
     query_claim_frames, QueryFrames)
@@ -30,7 +30,7 @@ __all__ = [
     'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'EXTRACTOR_KEYS',
     'extractor_settings', 'FeatureCache',
     'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',
-    'LocalFeatures', 'map_claim_frames', 'MapFrames', 'MapPairs',
+    'LocalFeatures', 'map_claim_frames', 'MapFrames', 'MapPairs', 'Neighbours',
     'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult', 'path_frames',
     'query_claim_frames', 'QueryFrames', 'REJECTED', 'rerank', 'SKIPPED', 'status_counts',
     'STATUSES', 'VERIFIED', 'Verifier', 'verify_dense', 'verify_pair',

@@ -25,6 +25,8 @@ import threading
 import time
 from typing import Callable, Sequence
 
+import numpy as np
+
 from vdna_pr_ros.maps.local_features import LocalFeatures
 from vdna_pr_ros.verification.dense import DenseFeatures, DenseParams, verify_dense
 from vdna_pr_ros.verification.features import FeatureExtractor
@@ -32,6 +34,10 @@ from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.window import MapPairs, QueryFrames
+
+#: ``(entry, radius)`` -> the map entries within ``radius`` places of ``entry`` that a
+#: candidate may be localised to, nearest first, with their stored features.
+Neighbours = Callable[[int, int], MapPairs]
 
 
 def intrinsics_from_config(cfg) -> Intrinsics | None:
@@ -99,7 +105,8 @@ class Verifier:
                pairs_of: Callable[[int, int], MapPairs],
                k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
                budget_ms: float | None = None,
-               order_key: Sequence[float] | None = None) -> list[PairResult]:
+               order_key: Sequence[float] | None = None,
+               neighbours_of: Neighbours | None = None) -> list[PairResult]:
         """
         Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
@@ -113,7 +120,9 @@ class Verifier:
         ``verify.stop_at_verified`` the candidates after a verified one get ``off`` too,
         except, when ``order_key`` (the re-ranking's key, :func:`rerank`) is given, those
         whose key is below every verified one's (they would still be ranked first). ``k_map``
-        defaults to ``k_query``: the same camera, possibly at another resolution.
+        defaults to ``k_query``: the same camera, possibly at another resolution. Given
+        ``neighbours_of``, a pair verified by local features is localised
+        (``verify.localise_radius``, :meth:`_localise`).
         """
         budget = self.cfg.budget_ms if budget_ms is None else budget_ms
         k_query = k_query or self.intrinsics
@@ -131,6 +140,10 @@ class Verifier:
             t0 = time.perf_counter()
             result = self._candidate(query, pairs_of(int(entry), n_pairs)[:n_pairs], k_query,
                                      k_map, deadline, rank < self.cfg.dense_top_k)
+            if result.verified and result.verifier != 'dense' and neighbours_of is not None \
+                    and self.cfg.localise_radius > 0 and result.map_entry is not None:
+                result = self._localise(query, result, neighbours_of(
+                    result.map_entry, self.cfg.localise_radius), k_query, k_map)
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
@@ -176,6 +189,29 @@ class Verifier:
             if _rank(result) > _rank(best):
                 best = result
         return best
+
+    def _localise(self, query: QueryFrames, claimed: PairResult, neighbours: MapPairs,
+                  k_query: Intrinsics | None, k_map: Intrinsics | None) -> PairResult:
+        """
+        Return the pair nearest the inlier-weighted centre of ``claimed`` and its neighbours.
+
+        The neighbours are paired with ``claimed``'s query frame; only verified pairs count.
+        Inliers grow with view overlap, which falls off on both sides of the nearest view, so
+        the centre of the inlier profile marks it; its peak alone is flat and moves with
+        texture (on the Corridor it moved 6 of 34 right claims out of +-2 frames).
+        """
+        found = [claimed]
+        for held, cand in neighbours:
+            result = self._pair_of(query, claimed.frame_offset, held, cand, k_query, k_map,
+                                   dense=False)
+            if result.verified:
+                found.append(result)
+        if len(found) == 1:
+            return claimed
+        steps = np.array([r.map_entry - claimed.map_entry for r in found], float)
+        weights = np.array([r.inliers for r in found], float)
+        centre = float((steps * weights).sum() / weights.sum())
+        return found[int(np.argmin(np.abs(steps - centre) + 1e-6 * np.abs(steps)))]
 
     def _pair_of(self, query: QueryFrames, k: int, held: int | None,
                  cand: LocalFeatures | None, k_query: Intrinsics | None,

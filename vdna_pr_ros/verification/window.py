@@ -251,6 +251,24 @@ class MapFrames:
             out.append((held, feats))
         return out
 
+    def neighbours(self, entry: int, radius: int, limit: int | None = None) -> MapPairs:
+        """
+        ``(entry, its stored features)`` within ``radius`` places of ``entry``, nearest first.
+
+        Only entries of ``entry``'s own source (its traverse) below ``limit`` (default: all;
+        the node: the entries its search could return) and with stored features.
+        """
+        store, sources = self.db.local_features, self.db.source_ids
+        if store is None or not 0 <= entry < len(self.db):
+            return []
+        end = min(len(self.db), len(store), len(self.db) if limit is None else int(limit))
+        out = []
+        for step in range(1, int(radius) + 1):
+            for held in (entry + step, entry - step):
+                if 0 <= held < end and sources[held] == sources[entry]:
+                    out.append((held, store.get(held)))
+        return out
+
     def _lookup(self, stamp: int, source: int) -> int | None:
         if self._sorted_n != len(self.db):  # the map grew (entries added online)
             self._newest = np.asarray(self.db.stamps_ns[:, -1])
