@@ -43,7 +43,9 @@ fundamental matrix put more true pairs above the far ones on Nordland (about 8 i
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
+import threading
 import time
 
 import cv2
@@ -283,8 +285,7 @@ def mutual_matches(query: np.ndarray, cand: np.ndarray, ratio: float = 0.9,
     if ratio < 1.0 and sim.shape[1] >= 2:
         best = sim[rows, best_j]
         if cand_rc is not None:
-            near = np.abs(cand_rc[None, :, :] - cand_rc[best_j][:, None, :]).max(axis=2)
-            second = np.where(near > radius, sim, -np.inf).max(axis=1)
+            second = np.where(_far_cells(cand_rc, radius)[best_j], sim, -np.inf).max(axis=1)
         else:
             second = -np.partition(-sim, 1, axis=1)[:, 1]
         d1 = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0))
@@ -294,6 +295,29 @@ def mutual_matches(query: np.ndarray, cand: np.ndarray, ratio: float = 0.9,
         keep &= np.argmax(sim, axis=0)[best_j] == rows
     qi = np.flatnonzero(keep)
     return qi, best_j[qi]
+
+
+#: Far-cell masks by (cells, radius): frames of one camera and backbone keep the same cells.
+_FAR_MASKS: OrderedDict[tuple[bytes, int], np.ndarray] = OrderedDict()
+_FAR_LOCK = threading.Lock()
+
+
+def _far_cells(cell_rc: np.ndarray, radius: int) -> np.ndarray:
+    """(m, m) mask of the cell pairs more than ``radius`` cells apart (Chebyshev), cached."""
+    rc = np.ascontiguousarray(cell_rc, np.int64)
+    key = (rc.tobytes(), int(radius))
+    with _FAR_LOCK:
+        far = _FAR_MASKS.get(key)
+        if far is not None:
+            _FAR_MASKS.move_to_end(key)
+            return far
+    far = np.maximum(np.abs(rc[:, None, 0] - rc[None, :, 0]),
+                     np.abs(rc[:, None, 1] - rc[None, :, 1])) > radius
+    with _FAR_LOCK:
+        _FAR_MASKS[key] = far
+        while len(_FAR_MASKS) > 8:
+            _FAR_MASKS.popitem(last=False)
+    return far
 
 
 def _refine(query: DenseFeatures, cand: DenseFeatures, qi: np.ndarray, ci: np.ndarray,
@@ -366,12 +390,18 @@ def spread(points: np.ndarray, size: tuple[int, int], grid: int) -> float:
         return 0.0
     col = np.clip((points[:, 0] * grid / size[0]).astype(np.int64), 0, grid - 1)
     row = np.clip((points[:, 1] * grid / size[1]).astype(np.int64), 0, grid - 1)
-    return len(np.unique(row * grid + col)) / float(grid * grid)
+    occupied = np.count_nonzero(np.bincount(row * grid + col, minlength=grid * grid))
+    return occupied / float(grid * grid)
 
 
 def dense_evidence(query: DenseFeatures, cand: DenseFeatures,
-                   params: DenseParams = DenseParams()) -> DenseEvidence:
-    """Verify one pair on dense features; return the full evidence."""
+                   params: DenseParams = DenseParams(), fit_all: bool = True) -> DenseEvidence:
+    """
+    Verify one pair on dense features; return the full evidence.
+
+    ``fit_all`` False: a pair with fewer tentative matches than the inliers it needs is
+    rejected without RANSAC (its inliers reported as 0), the verifier's yes/no.
+    """
     t0 = time.perf_counter()
     least = DENSE_MODELS[params.model]
 
@@ -396,9 +426,9 @@ def dense_evidence(query: DenseFeatures, cand: DenseFeatures,
         pq, pc = query.points[qi].astype(np.float64), cand.points[ci].astype(np.float64)
     cw, ch = query.cell_size(fine=refined)
     threshold = params.ransac_px or params.ransac_cells * 0.5 * (cw + ch)
-    # RANSAC runs even when there are fewer matches than min_inliers: the inlier count is
-    # the evidence a calibration (calibrate_min_inliers) needs.
-    if len(pq) < least:
+    # RANSAC runs even when there are fewer matches than min_inliers (unless not fit_all):
+    # the inlier count is the evidence a calibration (calibrate_min_inliers) needs.
+    if len(pq) < least or (not fit_all and len(pq) < params.needed_inliers(refined)):
         return done(REJECTED, matches=len(pq), coarse_matches=coarse, threshold_px=threshold,
                     refined=refined)
     pq, pc = np.ascontiguousarray(pq, np.float64), np.ascontiguousarray(pc, np.float64)
@@ -418,8 +448,12 @@ def dense_evidence(query: DenseFeatures, cand: DenseFeatures,
 
 def verify_dense(query: DenseFeatures, cand: DenseFeatures,
                  params: DenseParams = DenseParams()) -> PairResult:
-    """Verify one pair on dense features; return the same PairResult the ORB path returns."""
-    return dense_evidence(query, cand, params).result()
+    """
+    Verify one pair on dense features; return the same PairResult the ORB path returns.
+
+    Like the ORB path, a pair with too few tentative matches to verify is not fitted.
+    """
+    return dense_evidence(query, cand, params, fit_all=False).result()
 
 
 def calibrate_min_inliers(far_inliers, margin: int = 1) -> int:

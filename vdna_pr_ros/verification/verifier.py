@@ -35,6 +35,9 @@ from vdna_pr_ros.verification.geometry import (
     SKIPPED, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.window import MapPairs, QueryFrames
 
+#: Frames whose dense features a verifier keeps (a window's claims and the candidates' paths).
+DENSE_CACHE = 64
+
 #: ``(entry, radius)`` -> the map entries within ``radius`` places of ``entry`` that a
 #: candidate may be localised to, nearest first, with their stored features.
 Neighbours = Callable[[int, int], MapPairs]
@@ -100,6 +103,8 @@ class Verifier:
         self.intrinsics = intrinsics_from_config(cfg)
         self.dense = DenseParams.from_config(cfg) if cfg.dense != 'off' else None
         self.memo = PairMemo()
+        self._dense_cache: OrderedDict[tuple, tuple[object, DenseFeatures]] = OrderedDict()
+        self._dense_lock = threading.Lock()
 
     def verify(self, query: QueryFrames, entries: Sequence[int],
                pairs_of: Callable[[int, int], MapPairs],
@@ -249,15 +254,32 @@ class Verifier:
         """Verify a pair too small for local features on dense grids (the cascade's stage 2)."""
         if self.dense is None or query.dense is None or cand.dense is None:
             return PairResult(NOT_VERIFIABLE)
-        result = verify_dense(_dense(query), _dense(cand), self.dense)
+        result = verify_dense(self._dense_of(query), self._dense_of(cand), self.dense)
         result.verifier = 'dense'
         return result
 
+    def _dense_of(self, features: LocalFeatures) -> DenseFeatures:
+        """
+        Return the dense features of a frame's stored grid (kept for the frames used last).
 
-def _dense(features: LocalFeatures) -> DenseFeatures:
-    """Return the dense features of a frame's stored grid."""
-    grid = features.dense
-    return DenseFeatures.from_cells(grid.descriptors, grid.cells, grid.grid, features.size)
+        A stream pairs each frame again and again; the float32 copy of its float16 grid is
+        made once. Keyed by where the descriptors live: the cache holds them, so no other
+        array can take their place while the key is in use.
+        """
+        grid = features.dense
+        key = (grid.descriptors.__array_interface__['data'][0], grid.descriptors.shape,
+               grid.descriptors.dtype.str, tuple(features.size))
+        with self._dense_lock:
+            found = self._dense_cache.get(key)
+            if found is not None:
+                self._dense_cache.move_to_end(key)
+                return found[1]
+        made = DenseFeatures.from_cells(grid.descriptors, grid.cells, grid.grid, features.size)
+        with self._dense_lock:
+            self._dense_cache[key] = (grid.descriptors, made)
+            while len(self._dense_cache) > DENSE_CACHE:
+                self._dense_cache.popitem(last=False)
+        return made
 
 
 def _rank(result: PairResult) -> tuple[int, int, int]:

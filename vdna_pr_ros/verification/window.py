@@ -210,9 +210,14 @@ class QueryFrames:
 class MapFrames:
     """For a map entry, the entries holding its window's frames and their stored features."""
 
+    #: Entries whose features are kept (a few windows' claims over the top candidates).
+    KEPT = 512
+
     def __init__(self, db) -> None:
         """Read the map's window stamps and sources (a MapDatabase with local features)."""
         self.db = db
+        self._features: OrderedDict[int, LocalFeatures] = OrderedDict()
+        self._store = None
         self._sorted_n = -1
         self._order = self._newest = np.zeros(0, np.int64)
 
@@ -242,14 +247,35 @@ class MapFrames:
         ``query_len``: the query's window length, default the map's); with ``depth`` 1 they
         are the entry's own window frames.
         """
-        store = self.db.local_features
         out = []
         for window, j in path_frames(entry, speed, query_len or self.db.seq_len, depth, pairs):
             held = self.frame_entry(window, j)
-            feats = store.get(held) if store is not None and held is not None \
-                and held < len(store) else None
-            out.append((held, feats))
+            out.append((held, self.features(held)))
         return out
+
+    def features(self, entry: int | None) -> LocalFeatures | None:
+        """
+        Return ``entry``'s stored features (None: none stored, yet).
+
+        Consecutive windows claim mostly the same entries, so the last ones read are kept.
+        Only features found are: an online entry gets its features after it is added.
+        """
+        store = self.db.local_features
+        if store is None or entry is None or not 0 <= entry < len(store):
+            return None
+        found = self._features.get(entry)
+        if found is not None and self._store is store:
+            self._features.move_to_end(entry)
+            return found
+        if self._store is not store:
+            self._features.clear()
+            self._store = store
+        found = store.get(entry)
+        if found is not None:
+            self._features[entry] = found
+            while len(self._features) > self.KEPT:
+                self._features.popitem(last=False)
+        return found
 
     def neighbours(self, entry: int, radius: int, limit: int | None = None) -> MapPairs:
         """
@@ -266,7 +292,7 @@ class MapFrames:
         for step in range(1, int(radius) + 1):
             for held in (entry + step, entry - step):
                 if 0 <= held < end and sources[held] == sources[entry]:
-                    out.append((held, store.get(held)))
+                    out.append((held, self.features(held)))
         return out
 
     def _lookup(self, stamp: int, source: int) -> int | None:
