@@ -255,7 +255,7 @@ class MapFrames:
 
     def features(self, entry: int | None) -> LocalFeatures | None:
         """
-        Return ``entry``'s stored features (None: none stored, yet).
+        Return the stored features of an entry (None: none stored, yet).
 
         Consecutive windows claim mostly the same entries, so the last ones read are kept.
         Only features found are: an online entry gets its features after it is added.
