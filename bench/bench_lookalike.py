@@ -87,7 +87,7 @@ def dense_table(shared: Path, queries: dict, far: int) -> str:
     rows = []
     for label, (images, where) in queries.items():
         counts: dict[str, int] = {}
-        best = 0
+        best = most = 0
         for q, rgb in enumerate(images):
             results = verifier.verify_newest(describe(rgb), list(maps), maps.get, budget_ms=0)
             for status, n in status_counts(results).items():
@@ -97,13 +97,15 @@ def dense_table(shared: Path, queries: dict, far: int) -> str:
                            for j, r in zip(maps, results))
                 counts['verified_far'] = counts.get('verified_far', 0) + int(away)
             best = max([best] + [r.inliers for r in results])
+            most = max([most] + [r.matches for r in results])
         rows.append(f'| {label} | {len(images)} | {len(images) * len(maps)} | '
-                    f'{counts.get("verified", 0)} | {best} | {counts} |')
+                    f'{counts.get("verified", 0)} | {most} | {best} | {counts} |')
+    # a pair with fewer tentative matches than the inliers it needs is not fitted (0 inliers)
     return ('| queries vs the 200 day_right frames at 64x32, dense stage, one pair | '
-            'queries | pairs | verified pairs | most inliers | statuses |\n'
-            '|---|---:|---:|---:|---:|---|\n' + '\n'.join(rows)
-            + f'\n\ndense stage: {cfg.dense_layer}, {cfg.dense_min_inliers_coarse} inliers, '
-            f'spread {cfg.dense_min_spread}')
+            'queries | pairs | verified pairs | most matches | most inliers (pairs fitted) | '
+            'statuses |\n|---|---:|---:|---:|---:|---:|---|\n' + '\n'.join(rows)
+            + f'\n\ndense stage: {cfg.dense_layer}, {cfg.dense_min_inliers_coarse} inliers '
+            f'(a pair with fewer tentative matches is not fitted), spread {cfg.dense_min_spread}')
 
 
 def wrong_hypotheses(cfg: VerifyConfig, queries: list, maps: dict, offsets: list[int],

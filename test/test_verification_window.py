@@ -233,7 +233,7 @@ def test_map_frames_neighbours_stay_in_their_traverse_and_below_the_limit():
 
 def test_a_verified_pair_is_localised_to_the_centre_of_its_neighbours_inliers():
     corridor = require_shared('data', 'corridor')
-    verifier = Verifier(VerifyConfig())
+    verifier = Verifier(VerifyConfig(localise_radius=2))
     ex = verifier.extractor
     ref = {j: ex.extract(read_image_file(corridor / 'ref' / f'{j:07d}.jpg'))
            for j in range(59, 67)}

@@ -383,10 +383,12 @@ class VerifyConfig:
     close_unaccepted: bool = setting(True, dynamic=True)
     #: Localise a verified pair: its query frame is also tried against the map entries up to
     #: this many places on either side of the claimed one (that the search could return),
-    #: and the pair becomes the one with the most inliers. A window's VDNA pools its L frames
-    #: blind to their order, so a path localises the newest frame only to about half a
-    #: window (L // 2 = 2 for L = 5). 0: the claimed pair.
-    localise_radius: int = setting(2, between=(0, 100), dynamic=True)
+    #: and the pair becomes the one nearest the inlier-weighted centre of those that verify
+    #: (the published LoopClosure joins it). A path's rounding and speed put the newest
+    #: frame a place or so off. Chosen on the Corridor (development data) over every query
+    #: frame and claimed offset: 1 kept 64 of 66 right claims at +-2 frames and moved 20 of
+    #: 53 at +-3 into the tolerance; 2 moved 30 but let 7 right ones out. 0: the claim.
+    localise_radius: int = setting(1, between=(0, 100), dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first; verified when one pair is. The
     #: window claims that the query frame k before its newest shows the map frame k before
     #: the entry's, the sequence that each earlier query window showed the map window on the
@@ -424,6 +426,12 @@ class VerifyConfig:
     #: find (0: never). Whether a frame is verifiable at all is min_side's, on the frame as
     #: it comes.
     upsample_to: int = setting(480, between=(0, 16384))
+    #: Local features: ORB's FAST corner threshold (grey levels). ORB-SLAM detects at 20
+    #: and falls back to 7 where a cell has no corner (low contrast: night, flat indoor
+    #: light); with the max_features cap on the Harris ranking, detecting at 7 keeps the
+    #: strongest corners of a textured frame and still finds corners in a dark one (OpenCV's
+    #: default, and maps made before this setting: 20). ORB only.
+    fast_threshold: int = setting(7, between=(1, 255))
     #: Local features: SIFT descriptors as RootSIFT (L1-normalise, square root; compared with
     #: L2 like SIFT's). Only with features: sift.
     rootsift: bool = False

@@ -8,12 +8,14 @@ with the scale back to the source image, which is where camera intrinsics apply.
 Descriptors are uint8 for both kinds: ORB's are binary (Hamming), SIFT's are integers in
 0..255 that OpenCV stores as float32 (lossless as uint8, compared with L2).
 
-Opt-in image-side help for hard frames (all off by default, which keeps the features of
-existing maps): CLAHE contrast normalisation of the grey image before detection (night and
-flat light leave corners below the detectors' thresholds), upsampling of frames whose shorter
-side is below ``upsample_to`` (ORB's 31-pixel border and pyramid leave a 160x120 frame few
-keypoints), and RootSIFT (Arandjelovic and Zisserman 2012: L1-normalise, square root; L2 on
-RootSIFT is the Hellinger kernel on SIFT), stored as uint8 scaled to 0..255.
+Image-side help for hard frames, recorded in the maps it makes (maps made before an option
+describe their features unchanged): a low FAST threshold (``fast_threshold`` 7, ORB-SLAM's
+fallback for low-contrast cells: night and flat light leave corners below the default 20),
+upsampling of frames whose shorter side is below ``upsample_to`` (ORB's 31-pixel border and
+pyramid leave a 160x120 frame few keypoints); opt-in, CLAHE contrast normalisation of the
+grey image before detection, and RootSIFT (Arandjelovic and Zisserman 2012: L1-normalise,
+square root; L2 on RootSIFT is the Hellinger kernel on SIFT), stored as uint8 scaled to
+0..255.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ def check_kind(kind: str) -> str:
 #: one was made with (the image-side options came later and are recorded only when on).
 EXTRACTOR_KEYS = {'features': None, 'max_features': None, 'max_side': None, 'min_side': None,
                   'clahe': False, 'clahe_clip': 2.0, 'clahe_tiles': 8, 'upsample_to': 0,
-                  'rootsift': False, 'dense_layer': '', 'dense_dims': 0}
+                  'rootsift': False, 'fast_threshold': 20, 'dense_layer': '',
+                  'dense_dims': 0}
 
 
 def extractor_settings(info: dict) -> dict:
@@ -55,7 +58,7 @@ class FeatureExtractor:
     def __init__(self, kind: str = 'orb', max_features: int = 1000, max_side: int = 640,
                  min_side: int = 96, clahe: bool = False, clahe_clip: float = 2.0,
                  clahe_tiles: int = 8, upsample_to: int = 0, rootsift: bool = False,
-                 dense: dict | None = None) -> None:
+                 dense: dict | None = None, fast_threshold: int = 20) -> None:
         """
         Create the OpenCV detector; images with a side below ``min_side`` get no features.
 
@@ -73,6 +76,8 @@ class FeatureExtractor:
         if upsample_to < 0 or upsample_to > max_side:
             raise ConfigError(f'verify.upsample_to {upsample_to} must be in 0..max_side '
                               f'({max_side})')
+        if not 1 <= fast_threshold <= 255:
+            raise ConfigError(f'verify.fast_threshold {fast_threshold} must be in 1..255')
         if rootsift and kind != 'sift':
             raise ConfigError(f'verify.rootsift needs features: sift (not {kind!r})')
         self.max_features, self.max_side, self.min_side = max_features, max_side, min_side
@@ -82,8 +87,10 @@ class FeatureExtractor:
                        if clahe else None)
         self.dense = dict(dense) if dense else None
         self.bytes, self.norm = KINDS[kind]
-        self._detector = (cv2.ORB_create(nfeatures=max_features) if kind == 'orb'
-                          else cv2.SIFT_create(nfeatures=max_features))
+        self.fast_threshold = int(fast_threshold) if kind == 'orb' else 20
+        self._detector = (cv2.ORB_create(nfeatures=max_features,
+                                         fastThreshold=self.fast_threshold)
+                          if kind == 'orb' else cv2.SIFT_create(nfeatures=max_features))
 
     @classmethod
     def from_config(cls, cfg) -> 'FeatureExtractor':
@@ -92,7 +99,8 @@ class FeatureExtractor:
         if cfg.dense_layer:  # resolved for a backbone (or fixed by a map's features)
             dense = {'dense_layer': cfg.dense_layer, 'dense_dims': cfg.dense_dims}
         return cls(cfg.features, cfg.max_features, cfg.max_side, cfg.min_side, cfg.clahe,
-                   cfg.clahe_clip, cfg.clahe_tiles, cfg.upsample_to, cfg.rootsift, dense)
+                   cfg.clahe_clip, cfg.clahe_tiles, cfg.upsample_to, cfg.rootsift, dense,
+                   cfg.fast_threshold)
 
     def describe(self) -> dict:
         """Return what a map file records to check that its features are comparable."""
@@ -106,6 +114,8 @@ class FeatureExtractor:
             info['upsample_to'] = self.upsample_to
         if self.rootsift:
             info['rootsift'] = True
+        if self.fast_threshold != EXTRACTOR_KEYS['fast_threshold']:
+            info['fast_threshold'] = self.fast_threshold
         if self.dense:
             info.update(self.dense)
         return info

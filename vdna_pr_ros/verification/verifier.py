@@ -203,7 +203,8 @@ class Verifier:
         The neighbours are paired with ``claimed``'s query frame; only verified pairs count.
         Inliers grow with view overlap, which falls off on both sides of the nearest view, so
         the centre of the inlier profile marks it; its peak alone is flat and moves with
-        texture (on the Corridor it moved 6 of 34 right claims out of +-2 frames).
+        texture (Corridor, radius 1: the peak let 6 of 66 right claims out of +-2 frames,
+        the centre 2).
         """
         found = [claimed]
         for held, cand in neighbours:
