@@ -16,7 +16,9 @@ With the shared MobileNetV2 and the Gardens Point bags:
    backbone on two CPU threads instead of all but one), ``verify-all-candidates`` (default
    with the verification of before its per-window cost work: every ``verify.top_k``
    candidate tried, the newest frame described on the verifier thread), ``no-prefetch``
-   (default with the newest frame described on the verifier thread);
+   (default with the newest frame described on the verifier thread), ``no-localise``
+   (default without ``verify.localise_radius``), ``fast-20`` (default on a map whose ORB
+   features were found at OpenCV's FAST threshold 20, which the node then uses too);
 3. the day_left bag (CompressedImage) is replayed over DDS at each ``--rates`` value,
    ``--frames`` frames per rate (the 200-frame bag cycled), restamped at publication so that
    "stamp -> candidates received" is the true end-to-end latency;
@@ -67,7 +69,11 @@ VARIANTS = {
     # newest frame's features extracted on the verifier thread
     'verify-all-candidates': {'verify.stop_at_verified': False, 'verify.prefetch': False},
     'no-prefetch': {'verify.prefetch': False},  # default with the newest frame described late
+    'no-localise': {'verify.localise_radius': 0},  # the claimed pair joins the loop closure
+    'fast-20': {},  # ORB at OpenCV's FAST threshold: its map is made so (MAP_VARIANTS)
 }
+#: Variants whose map is made with other settings (the node adopts a map's feature settings).
+MAP_VARIANTS = {'fast-20': 'verify:\n  fast_threshold: 20\n'}
 #: Stages whose 95th percentile is reported too (the verification target is a p95).
 P95_STAGES = ('verify',)
 
@@ -247,7 +253,13 @@ def main(argv: list[str] | None = None) -> int:
         os.environ[key] = value
     rows = []
     for i, variant in enumerate(args.variants):
-        rows += run_node(args, big, queries, work, variant, args.domain_id + i)
+        uses = big
+        if variant in MAP_VARIANTS:
+            settings = work / f'{variant}.yaml'
+            settings.write_text('/**:\n  ros__parameters:\n' + ''.join(
+                f'    {line}\n' for line in MAP_VARIANTS[variant].splitlines()))
+            uses = benchmark_map(work, model, right, args.entries, config=(variant, settings))
+        rows += run_node(args, uses, queries, work, variant, args.domain_id + i)
     report = table(rows, args.entries)
     print(report)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

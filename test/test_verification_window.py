@@ -241,7 +241,7 @@ def test_a_verified_pair_is_localised_to_the_centre_of_its_neighbours_inliers():
     # the path claims map frame 64 for query frame 61: verified, but 3 frames off (+-2 true)
     claimed = [(64, ref[64])]
 
-    def neighbours(entry, radius):
+    def neighbours(rank, entry, radius):
         return [(j, ref[j]) for s in range(1, radius + 1) for j in (entry + s, entry - s)
                 if j in ref]
 

@@ -33,8 +33,7 @@ from vdna_pr_ros.pipeline.run_stats import RateLimitedLog, Stats
 from vdna_pr_ros.pipeline.streaming import LatestSlot
 from vdna_pr_ros.pipeline.window_result import Result
 from vdna_pr_ros.verification import (
-    FeatureCache, FeatureExtractor, Intrinsics, MapPairs, Neighbours, PairResult, QueryFrames,
-    SKIPPED)
+    FeatureCache, FeatureExtractor, Intrinsics, MapPairs, PairResult, QueryFrames, SKIPPED)
 
 #: Called with a job once its candidates carry their verification (or ``skipped``).
 Emit = Callable[[VerifyJob], None]
@@ -154,8 +153,9 @@ class VerifyStage:
                 pipeline.verification.attach(job.result.added_entry, query.features(0))
         left = max(1e-3, budget_ms - (time.monotonic() - start) * 1e3) if budget_ms > 0 \
             else 0.0
-        pipeline.verification.verify(job.result, query, job.pairs, self.intrinsics, left,
-                                     self._neighbours(job.result.searched))
+        pipeline.verification.verify(
+            job.result, query, job.pairs, self.intrinsics, left,
+            pipeline.verification.localised(job.result, self._neighbours(job.result.searched)))
         job.timer.lap('verify')
         best = job.result.candidates[0] if job.result.candidates else None
         self._stats.count('verified', int(bool(best and best['verification']['verified'])))
@@ -172,7 +172,7 @@ class VerifyStage:
         except Exception as err:  # the window is out; later windows report not_available
             self._log.warn('verify', f'describing frames failed: {type(err).__name__}: {err}')
 
-    def _neighbours(self, searched: int) -> Neighbours:
+    def _neighbours(self, searched: int) -> Callable[[int, int], MapPairs]:
         """Where a verified pair may be localised: entries the window's search could return."""
         def neighbours(entry: int, radius: int) -> MapPairs:
             with self._lock:  # the runner may be adding entries

@@ -38,9 +38,10 @@ from vdna_pr_ros.verification.window import MapPairs, QueryFrames
 #: Frames whose dense features a verifier keeps (a window's claims and the candidates' paths).
 DENSE_CACHE = 64
 
-#: ``(entry, radius)`` -> the map entries within ``radius`` places of ``entry`` that a
-#: candidate may be localised to, nearest first, with their stored features.
-Neighbours = Callable[[int, int], MapPairs]
+#: ``(candidate's position, entry, radius)`` -> the map entries within ``radius`` places of
+#: ``entry`` that the candidate's verified pair may be localised to, nearest first, with their
+#: stored features (none: the pair stays).
+Neighbours = Callable[[int, int, int], MapPairs]
 
 
 def intrinsics_from_config(cfg) -> Intrinsics | None:
@@ -148,7 +149,7 @@ class Verifier:
             if result.verified and result.verifier != 'dense' and neighbours_of is not None \
                     and self.cfg.localise_radius > 0 and result.map_entry is not None:
                 result = self._localise(query, result, neighbours_of(
-                    result.map_entry, self.cfg.localise_radius), k_query, k_map)
+                    rank, result.map_entry, self.cfg.localise_radius), k_query, k_map)
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
