@@ -25,6 +25,7 @@ import pytest
 
 from vdna_pr_ros.cli import eval as eval_cli
 from vdna_pr_ros.cli import map as map_cli
+from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.evaluation.live import live_recall, LiveRun, summarise
 from vdna_pr_ros.maps.build import map_calibration
 from vdna_pr_ros.maps.map_db import MapDatabase
@@ -166,13 +167,16 @@ def check_verified(docs: list[dict], frame_of: dict, map_frames) -> None:
     assert len(timed) >= 0.5 * len(docs)
     assert some >= 0.3 * len(timed) and near >= 0.95 * len(offsets)
     # a verified pair names its frames: the query's frame_offset back, and the map entry
-    # holding the map frame as far back (one entry per frame in this map: entry - offset)
+    # holding the map frame as far back (one entry per frame in this map: entry - offset);
+    # an off-speed path's pair may be localised to a neighbour (verify.localise_radius)
+    radius = VerifyConfig().localise_radius
     for d in docs:
         for c in d['candidates']:
             check = c['verification']
             if check['verified']:
                 assert check['frame_offset'] < d['window']['length']
-                assert check['map_entry'] == c['entry'] - check['frame_offset'], check
+                moved = check['map_entry'] - (c['entry'] - check['frame_offset'])
+                assert abs(moved) <= (0 if c['speed'] == 1.0 else radius), check
 
 
 def test_live_node_verifies_with_the_frames_of_the_sequence(tmp_path, monkeypatch, shared_map):
