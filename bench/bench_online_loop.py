@@ -70,7 +70,7 @@ def score(outputs, n_ref: int, period: int, tol: int) -> dict:
     rows, wrong = [], []
     for out in outputs:
         k = (out.result.stamp_ns - T0) // period
-        if k < n_ref + out.result.window_stamps.__len__() - 1:
+        if k < n_ref + len(out.result.window_stamps) - 1:
             continue  # a window with ref frames: not a revisit window
         i = k - n_ref
         best = out.result.candidates[0] if out.result.candidates else None

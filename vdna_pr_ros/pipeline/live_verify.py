@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import Callable
 
 from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.maps.map_db import MapDatabase
@@ -91,22 +90,23 @@ class LiveVerification:
             return []
         return self._map_frames.neighbours(entry, radius, limit)
 
-    @staticmethod
-    def localised(result: Result, neighbours: Callable[[int, int], MapPairs]) -> Neighbours:
+    def localised(self, result: Result, lock) -> Neighbours:
         """
-        Where the candidates' verified pairs may be localised: only off-speed paths' pairs.
+        Where ``result``'s verified pairs may be localised: only off-speed paths' pairs.
 
         A path at speed 1 pairs the query and map frames one for one; a path at another
         speed was fitted over its D windows, and its pairs drift with the fit (on the
         Corridor stream every closure more than 2 frames off had speed 0.8 or 1.12), so
-        only those pay the neighbours' pairs.
+        only those pay the neighbours' pairs, among the entries the window's search could
+        return. ``lock``: the runner's, held while the map is read (entries may be added).
         """
         speeds = [float(c.get('speed', 1.0)) for c in result.candidates]
 
         def of(rank: int, entry: int, radius: int) -> MapPairs:
             if rank >= len(speeds) or abs(speeds[rank] - 1.0) < 1e-6:
                 return []
-            return neighbours(entry, radius)
+            with lock:
+                return self.neighbours(entry, radius, result.searched)
         return of
 
     def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],

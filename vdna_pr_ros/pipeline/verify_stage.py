@@ -33,7 +33,7 @@ from vdna_pr_ros.pipeline.run_stats import RateLimitedLog, Stats
 from vdna_pr_ros.pipeline.streaming import LatestSlot
 from vdna_pr_ros.pipeline.window_result import Result
 from vdna_pr_ros.verification import (
-    FeatureCache, FeatureExtractor, Intrinsics, MapPairs, PairResult, QueryFrames, SKIPPED)
+    FeatureCache, FeatureExtractor, Intrinsics, PairResult, QueryFrames, SKIPPED)
 
 #: Called with a job once its candidates carry their verification (or ``skipped``).
 Emit = Callable[[VerifyJob], None]
@@ -155,7 +155,7 @@ class VerifyStage:
             else 0.0
         pipeline.verification.verify(
             job.result, query, job.pairs, self.intrinsics, left,
-            pipeline.verification.localised(job.result, self._neighbours(job.result.searched)))
+            pipeline.verification.localised(job.result, self._lock))
         job.timer.lap('verify')
         best = job.result.candidates[0] if job.result.candidates else None
         self._stats.count('verified', int(bool(best and best['verification']['verified'])))
@@ -171,13 +171,6 @@ class VerifyStage:
                 query.features(k)
         except Exception as err:  # the window is out; later windows report not_available
             self._log.warn('verify', f'describing frames failed: {type(err).__name__}: {err}')
-
-    def _neighbours(self, searched: int) -> Callable[[int, int], MapPairs]:
-        """Where a verified pair may be localised: entries the window's search could return."""
-        def neighbours(entry: int, radius: int) -> MapPairs:
-            with self._lock:  # the runner may be adding entries
-                return self.pipeline.verification.neighbours(entry, radius, searched)
-        return neighbours
 
     def _emit_unverified(self, job: VerifyJob) -> None:
         """Emit a window the verifier had no time for, its candidates ``skipped``."""
