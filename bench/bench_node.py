@@ -17,8 +17,10 @@ With the shared MobileNetV2 and the Gardens Point bags:
    with the verification of before its per-window cost work: every ``verify.top_k``
    candidate tried, the newest frame described on the verifier thread), ``no-prefetch``
    (default with the newest frame described on the verifier thread), ``no-localise``
-   (default without ``verify.localise_radius``), ``fast-20`` (default on a map whose ORB
-   features were found at OpenCV's FAST threshold 20, which the node then uses too);
+   (default without ``verify.localise_radius``), ``newest-first`` (default with every
+   path's claims tried newest first, ``verify.centre_first`` off), ``fast-20`` (default on
+   a map whose ORB features were found at OpenCV's FAST threshold 20, which the node then
+   uses too);
 3. the day_left bag (CompressedImage) is replayed over DDS at each ``--rates`` value,
    ``--frames`` frames per rate (the 200-frame bag cycled), restamped at publication so that
    "stamp -> candidates received" is the true end-to-end latency;
@@ -70,6 +72,7 @@ VARIANTS = {
     'verify-all-candidates': {'verify.stop_at_verified': False, 'verify.prefetch': False},
     'no-prefetch': {'verify.prefetch': False},  # default with the newest frame described late
     'no-localise': {'verify.localise_radius': 0},  # the claimed pair joins the loop closure
+    'newest-first': {'verify.centre_first': False},  # off-speed paths' claims newest first
     'fast-20': {},  # ORB at OpenCV's FAST threshold: its map is made so (MAP_VARIANTS)
 }
 #: Variants whose map is made with other settings (the node adopts a map's feature settings).

@@ -232,13 +232,19 @@
       # moved 20 of 53 at +-3 into the tolerance; 2 moved 30 but let 7 right ones out. 0:
       # the claim. Range [0, 100].
       localise_radius: 1
-      # Claimed frame pairs tried per candidate, newest first; verified when one pair is.
-      # The window claims that the query frame k before its newest shows the map frame k
-      # before the entry's, the sequence that each earlier query window showed the map
-      # window on the candidate's matched path (verification.window). 0 = every claimed pair
-      # (up to matching.sequence_length + L - 1), L = the window's own, 1 = the newest
-      # frames only. Range [0, 10000].
+      # Claimed frame pairs tried per candidate, newest first (see centre_first); verified
+      # when one pair is. The window claims that the query frame k before its newest shows
+      # the map frame k before the entry's, the sequence that each earlier query window
+      # showed the map window on the candidate's matched path (verification.window). 0 =
+      # every claimed pair (up to matching.sequence_length + L - 1), L = the window's own, 1
+      # = the newest frames only. Range [0, 10000].
       window_pairs: 0
+      # Frames with local features try an off-speed path's claims nearest its centre first
+      # (verification.window.claim_order): a path fitted at a grid speed drifts from the
+      # true one away from its centre, so its newest claim is its least sure (Corridor:
+      # within +-2 frames for 46 of 49 off-speed paths, 12 windows back for 38 of 38). The
+      # closure then joins an older query frame. Off: newest first.
+      centre_first: true
       # Node: extract each frame's local features on a thread of their own while its window
       # is searched (off: on the verifier thread, adding to the window's verification time).
       # [ro]

@@ -12,7 +12,7 @@ from vdna_pr_ros.evaluation.verified import verified_scores
 from vdna_pr_ros.io.images import read_image_file
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.verification import (
-    claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames, NOT_AVAILABLE,
+    claim_order, claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames, NOT_AVAILABLE,
     path_frames, query_claim_frames, QueryFrames, REJECTED, VERIFIED, Verifier)
 
 
@@ -49,6 +49,32 @@ def test_an_older_aligned_pair_verifies_a_window_whose_newest_frames_do_not():
     newest = Verifier(VerifyConfig(window_pairs=1))
     (alone,) = newest.verify(query, [7], lambda entry, n: pairs[:n], budget_ms=0)
     assert alone.status != VERIFIED and alone.frame_offset == 0
+
+
+def test_an_off_speed_path_tries_the_claims_nearest_its_centre_first():
+    # D = 25 windows of L = 5: 29 claims; claim k is in the window max(0, k - 4) back
+    assert claim_order(29, 5, 1.0) == list(range(29))  # speed 1: newest first
+    order = claim_order(29, 5, 1.12)
+    assert sorted(order) == list(range(29))
+    assert order[:3] == [16, 15, 17]  # the window 12 back is the centre; ties newest first
+    assert order[-6:] == [0, 1, 2, 3, 4, 28]  # the newest window's and the oldest, farthest
+    assert claim_order(5, 5, 0.8) == list(range(5))  # one window: no path to centre on
+    # a path cut short (by the map's start) centres on the claims it has
+    assert claim_order(9, 5, 0.8)[0] == 6
+
+
+def test_an_ordered_candidate_reports_its_surest_verified_pair():
+    verifier = Verifier(VerifyConfig())
+    ex = verifier.extractor
+    views = [scene_pair(seed) for seed in (21, 22, 23)]
+    query = QueryFrames(ex, [(30 - 10 * k, views[k][0]) for k in range(3)])
+    pairs = [(9 - k, ex.extract(views[k][1])) for k in range(3)]  # every pair verifies
+    (newest,) = verifier.verify(query, [9], lambda entry, n: pairs[:n], budget_ms=0)
+    assert newest.verified and (newest.frame_offset, newest.map_entry) == (0, 9)
+    (surest,) = verifier.verify(query, [9], lambda entry, n: pairs[:n], budget_ms=0,
+                                order_of=lambda rank, n: [2, 1, 0][:n])
+    assert surest.verified and (surest.frame_offset, surest.map_entry) == (2, 7)
+    assert surest.query_key == 10
 
 
 def test_unrelated_windows_stay_rejected_and_report_their_best_pair():

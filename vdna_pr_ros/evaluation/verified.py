@@ -26,7 +26,7 @@ from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
 from vdna_pr_ros.matching.decision import (accept_best, ClosureCalibration, DENSE,
                                            verification_closes)
 from vdna_pr_ros.verification import (
-    FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
+    claim_order, FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
     status_counts, Verifier)
 from vdna_pr_ros.verification.dense_describer import DenseDescriber
 from vdna_pr_ros.verification.offline import frames_features
@@ -40,12 +40,14 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
                    query_of: Callable[[int], QueryFrames], pairs_of: ClaimedPairs,
                    k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
                    progress: bool = True, speeds: np.ndarray | None = None,
-                   depth: np.ndarray | None = None) -> dict:
+                   depth: np.ndarray | None = None, seq_len: int = 1) -> dict:
     """
     Verify every query's first ``top_k`` candidates (no time budget: repeatable).
 
     ``speeds`` (Q, k) and ``depth`` (Q,) are the sequence matching's paths (default: speed 1,
-    depth 1, the window's own pairs); queries are verified in stream order, as the node does.
+    depth 1, the window's own pairs); queries are verified in stream order, as the node does,
+    each candidate's pairs in the node's order (``verify.centre_first``; ``seq_len``: the
+    query windows' length).
     """
     top = min(verifier.cfg.top_k, ranked.shape[1])
     speeds = np.ones(ranked.shape) if speeds is None else np.asarray(speeds, np.float64)
@@ -63,8 +65,12 @@ def verify_ranking(verifier: Verifier, ranked: np.ndarray,
 
         def claimed(entry: int, n: int, q: int = q, speed_of: dict = speed_of) -> MapPairs:
             return pairs_of(entry, n, speed_of.get(entry, 1.0), int(depth[q]))
+
+        def order(rank: int, n: int, q: int = q) -> list[int]:
+            return claim_order(n, seq_len, float(speeds[q, rank]))
         results = verifier.verify(query_of(q), ranked[q, :top], claimed, k_query, k_map,
-                                  budget_ms=0)
+                                  budget_ms=0,
+                                  order_of=order if verifier.cfg.centre_first else None)
         inliers[q] = [r.inliers for r in results]
         matches[q] = [r.matches for r in results]
         verified[q] = [r.verified for r in results]
@@ -211,7 +217,8 @@ def format_verified(scores: dict) -> str:
 def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
                           query_of: Callable[[int], QueryFrames], pairs_of: ClaimedPairs,
                           accept_distance: float, progress: bool = True,
-                          calibration: ClosureCalibration | None = None) -> dict:
+                          calibration: ClosureCalibration | None = None,
+                          seq_len: int = 1) -> dict:
     """Verify the ranking of an evaluation's ``results`` and score it both ways."""
     per_query = results['per_query']
     ranked = np.asarray(per_query['top_k_indices'], np.int64)
@@ -219,7 +226,7 @@ def evaluate_verification(verifier: Verifier, results: dict, gt: GroundTruth,
     distances = np.where(np.isfinite(distances), distances, np.inf)
     speeds, depth = sequence_paths(results)
     verification = verify_ranking(verifier, ranked, query_of, pairs_of,
-                                  verifier.intrinsics, None, progress, speeds, depth)
+                                  verifier.intrinsics, None, progress, speeds, depth, seq_len)
     scores = verified_scores(ranked, distances, gt, verification, accept_distance,
                              verifier.cfg.min_inliers, results.get('precision'), calibration,
                              verifier.cfg.close_unaccepted)
@@ -288,4 +295,4 @@ def verify_results(verify_cfg, accept_distance: float, results: dict, gt: Ground
     def query_of(q: int) -> QueryFrames:
         return QueryFrames.from_features([(f, feats.get(f)) for f in claims[q]])
     return evaluate_verification(verifier, results, gt, query_of, pairs_of, accept_distance,
-                                 progress, calibration)
+                                 progress, calibration, query_windows.shape[1])

@@ -16,8 +16,8 @@ from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.pipeline.window_result import Result, VerificationSummary
 from vdna_pr_ros.verification import (
-    EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, Intrinsics, LocalFeatures, MapFrames,
-    MapPairs, Neighbours, QueryFrames, rerank, Verifier)
+    claim_order, ClaimOrder, EXTRACTOR_KEYS, extractor_settings, FeatureExtractor, Intrinsics,
+    LocalFeatures, MapFrames, MapPairs, Neighbours, QueryFrames, rerank, Verifier)
 from vdna_pr_ros.verification.dense_describer import DenseDescriber
 
 LOG = logging.getLogger(__name__)
@@ -109,20 +109,30 @@ class LiveVerification:
                 return self.neighbours(entry, radius, result.searched)
         return of
 
+    def orders(self, result: Result, seq_len: int) -> ClaimOrder | None:
+        """The order each candidate's claimed pairs are tried in (``verify.centre_first``)."""
+        if not self.cfg.centre_first:
+            return None
+        speeds = [float(c.get('speed', 1.0)) for c in result.candidates]
+        return lambda rank, n: claim_order(n, seq_len, speeds[rank] if rank < len(speeds)
+                                           else 1.0)
+
     def verify(self, result: Result, query: QueryFrames, pairs: list[MapPairs],
                intrinsics: Intrinsics | None, budget_ms: float | None = None,
-               neighbours_of: Neighbours | None = None) -> None:
+               neighbours_of: Neighbours | None = None,
+               order_of: ClaimOrder | None = None) -> None:
         """
         Verify ``result``'s candidates in place (adds ``verification``; may re-rank).
 
-        ``neighbours_of``: where a verified pair may be localised (None: not localised).
+        ``neighbours_of``: where a verified pair may be localised (None: not localised);
+        ``order_of``: the order of each candidate's pairs (:meth:`orders`; None: newest first).
         """
         # re-ranking puts the nearest verified candidate first: nearer ones are still tried
         distances = [c['distance'] for c in result.candidates] if self.cfg.rerank else None
         outcomes = self.verifier.verify(query, range(len(result.candidates)),
                                         lambda i, n: pairs[i][:n] if i < len(pairs) else [],
                                         intrinsics, self._map_intrinsics(), budget_ms,
-                                        distances, neighbours_of)
+                                        distances, neighbours_of, order_of)
         for cand, outcome in zip(result.candidates, outcomes):
             cand['verification'] = outcome.to_dict()
         if self.cfg.rerank and any(o.verified for o in outcomes):

@@ -153,9 +153,10 @@ class VerifyStage:
                 pipeline.verification.attach(job.result.added_entry, query.features(0))
         left = max(1e-3, budget_ms - (time.monotonic() - start) * 1e3) if budget_ms > 0 \
             else 0.0
-        pipeline.verification.verify(
-            job.result, query, job.pairs, self.intrinsics, left,
-            pipeline.verification.localised(job.result, self._lock))
+        verification = pipeline.verification
+        verification.verify(job.result, query, job.pairs, self.intrinsics, left,
+                            verification.localised(job.result, self._lock),
+                            verification.orders(job.result, pipeline.cfg.vdna.seq_len))
         job.timer.lap('verify')
         best = job.result.candidates[0] if job.result.candidates else None
         self._stats.count('verified', int(bool(best and best['verification']['verified'])))

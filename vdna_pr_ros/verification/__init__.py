@@ -20,13 +20,13 @@ from vdna_pr_ros.verification.geometry import (
     GeometryParams, Intrinsics, NOT_AVAILABLE, NOT_VERIFIABLE, OFF, PairResult, REJECTED,
     SKIPPED, STATUSES, VERIFIED, verify_pair)
 from vdna_pr_ros.verification.verifier import (
-    intrinsics_from_config, Neighbours, PairMemo, rerank, status_counts, Verifier)
+    ClaimOrder, intrinsics_from_config, Neighbours, PairMemo, rerank, status_counts, Verifier)
 from vdna_pr_ros.verification.window import (
-    claimed_frames, FeatureCache, map_claim_frames, MapFrames, MapPairs, path_frames,
+    claim_order, claimed_frames, FeatureCache, map_claim_frames, MapFrames, MapPairs, path_frames,
     query_claim_frames, QueryFrames)
 
 __all__ = [
-    'calibrate_min_inliers', 'claimed_frames', 'dense_evidence', 'dense_features',
+    'calibrate_min_inliers', 'claim_order', 'claimed_frames', 'ClaimOrder', 'dense_evidence', 'dense_features',
     'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'EXTRACTOR_KEYS',
     'extractor_settings', 'FeatureCache',
     'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',

@@ -43,6 +43,9 @@ DENSE_CACHE = 64
 #: stored features (none: the pair stays).
 Neighbours = Callable[[int, int, int], MapPairs]
 
+#: ``(candidate's position, number of its claimed pairs)`` -> the positions in trying order.
+ClaimOrder = Callable[[int, int], Sequence[int]]
+
 
 def intrinsics_from_config(cfg) -> Intrinsics | None:
     """``verify.fx/fy/cx/cy`` as Intrinsics (any image size), None when not all set."""
@@ -112,7 +115,8 @@ class Verifier:
                k_query: Intrinsics | None = None, k_map: Intrinsics | None = None,
                budget_ms: float | None = None,
                order_key: Sequence[float] | None = None,
-               neighbours_of: Neighbours | None = None) -> list[PairResult]:
+               neighbours_of: Neighbours | None = None,
+               order_of: ClaimOrder | None = None) -> list[PairResult]:
         """
         Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
@@ -128,7 +132,9 @@ class Verifier:
         whose key is below every verified one's (they would still be ranked first). ``k_map``
         defaults to ``k_query``: the same camera, possibly at another resolution. Given
         ``neighbours_of``, a pair verified by local features is localised
-        (``verify.localise_radius``, :meth:`_localise`).
+        (``verify.localise_radius``, :meth:`_localise`). Given ``order_of``, frames with
+        local features try a candidate's pairs in its order (:func:`.window.claim_order`:
+        an off-speed path's surest claims first); the dense stage keeps newest first.
         """
         budget = self.cfg.budget_ms if budget_ms is None else budget_ms
         k_query = k_query or self.intrinsics
@@ -144,8 +150,11 @@ class Verifier:
                 out.append(PairResult(SKIPPED))
                 continue
             t0 = time.perf_counter()
-            result = self._candidate(query, pairs_of(int(entry), n_pairs)[:n_pairs], k_query,
-                                     k_map, deadline, rank < self.cfg.dense_top_k)
+            pairs = pairs_of(int(entry), n_pairs)[:n_pairs]
+            order = order_of(rank, len(pairs)) \
+                if order_of is not None and self._has_local_features(query) else None
+            result = self._candidate(query, pairs, k_query, k_map, deadline,
+                                     rank < self.cfg.dense_top_k, order)
             if result.verified and result.verifier != 'dense' and neighbours_of is not None \
                     and self.cfg.localise_radius > 0 and result.map_entry is not None:
                 result = self._localise(query, result, neighbours_of(
@@ -174,16 +183,22 @@ class Verifier:
                            lambda entry, _: [(entry, features_of(entry))], k_query, k_map,
                            budget_ms)
 
+    def _has_local_features(self, query: QueryFrames) -> bool:
+        """Whether the newest query frame is large enough for local features."""
+        newest = query.features(0) if len(query) else None
+        return newest is not None and (len(newest) > 0 or self.extractor.verifiable(*newest.size))
+
     def _candidate(self, query: QueryFrames, pairs: MapPairs, k_query: Intrinsics | None,
                    k_map: Intrinsics | None, deadline: float | None,
-                   dense: bool = True) -> PairResult:
+                   dense: bool = True, order: Sequence[int] | None = None) -> PairResult:
         best = PairResult(NOT_AVAILABLE)
         agreeing: list[PairResult] = []  # dense-verified pairs among the newest dense_pairs
-        for k, (held, cand) in enumerate(pairs):  # verify() cut them to the query's frames
-            if k and deadline is not None and time.perf_counter() >= deadline:
+        for tried, k in enumerate(range(len(pairs)) if order is None else order):
+            held, cand = pairs[k]  # verify() cut them to the query's frames
+            if tried and deadline is not None and time.perf_counter() >= deadline:
                 break
             if k >= self.cfg.dense_pairs and (agreeing or best.verifier == 'dense'):
-                break  # dense pairs past the newest dense_pairs do not count
+                continue  # dense pairs past the newest dense_pairs do not count
             result = self._pair_of(query, k, held, cand, k_query, k_map, dense)
             if result.verified and result.verifier != 'dense':
                 return result
