@@ -237,7 +237,7 @@
       # the map frame k before the entry's, the sequence that each earlier query window
       # showed the map window on the candidate's matched path (verification.window). 0 =
       # every claimed pair (up to matching.sequence_length + L - 1), L = the window's own, 1
-      # = the newest frames only. Range [0, 10000].
+      # = the newest frames. Range [0, 10000].
       window_pairs: 0
       # Frames with local features try an off-speed path's claims nearest its centre first
       # (verification.window.claim_order): a path fitted at a grid speed drifts from the

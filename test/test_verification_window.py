@@ -12,8 +12,8 @@ from vdna_pr_ros.evaluation.verified import verified_scores
 from vdna_pr_ros.io.images import read_image_file
 from vdna_pr_ros.maps.map_db import MapDatabase
 from vdna_pr_ros.verification import (
-    claim_order, claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames, NOT_AVAILABLE,
-    path_frames, query_claim_frames, QueryFrames, REJECTED, VERIFIED, Verifier)
+    claim_order, claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames,
+    NOT_AVAILABLE, path_frames, query_claim_frames, QueryFrames, REJECTED, VERIFIED, Verifier)
 
 
 class CountingExtractor(FeatureExtractor):

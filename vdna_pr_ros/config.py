@@ -390,10 +390,10 @@ class VerifyConfig:
     #: 53 at +-3 into the tolerance; 2 moved 30 but let 7 right ones out. 0: the claim.
     localise_radius: int = setting(1, between=(0, 100), dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first (see centre_first); verified
-    #: when one pair is. The window claims that the query frame k before its newest shows the map frame k before
-    #: the entry's, the sequence that each earlier query window showed the map window on the
-    #: candidate's matched path (verification.window). 0 = every claimed pair (up to
-    #: matching.sequence_length + L - 1), L = the window's own, 1 = the newest frames only.
+    #: when one pair is. The window claims that the query frame k before its newest shows the
+    #: map frame k before the entry's, the sequence that each earlier query window showed the
+    #: map window on the candidate's matched path (verification.window). 0 = every claimed pair
+    #: (up to matching.sequence_length + L - 1), L = the window's own, 1 = the newest frames.
     window_pairs: int = setting(0, between=(0, 10_000), dynamic=True)
     #: Frames with local features try an off-speed path's claims nearest its centre first
     #: (verification.window.claim_order): a path fitted at a grid speed drifts from the

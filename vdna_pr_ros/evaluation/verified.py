@@ -26,8 +26,8 @@ from vdna_pr_ros.evaluation.operating import DecisionScore, operating_precision
 from vdna_pr_ros.matching.decision import (accept_best, ClosureCalibration, DENSE,
                                            verification_closes)
 from vdna_pr_ros.verification import (
-    claim_order, FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames, QueryFrames,
-    status_counts, Verifier)
+    claim_order, FeatureExtractor, Intrinsics, map_claim_frames, MapPairs, query_claim_frames,
+    QueryFrames, status_counts, Verifier)
 from vdna_pr_ros.verification.dense_describer import DenseDescriber
 from vdna_pr_ros.verification.offline import frames_features
 

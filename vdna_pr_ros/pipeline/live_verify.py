@@ -110,7 +110,7 @@ class LiveVerification:
         return of
 
     def orders(self, result: Result, seq_len: int) -> ClaimOrder | None:
-        """The order each candidate's claimed pairs are tried in (``verify.centre_first``)."""
+        """Return the order each candidate's claimed pairs are tried in (verify.centre_first)."""
         if not self.cfg.centre_first:
             return None
         speeds = [float(c.get('speed', 1.0)) for c in result.candidates]

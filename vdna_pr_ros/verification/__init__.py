@@ -26,9 +26,9 @@ from vdna_pr_ros.verification.window import (
     query_claim_frames, QueryFrames)
 
 __all__ = [
-    'calibrate_min_inliers', 'claim_order', 'claimed_frames', 'ClaimOrder', 'dense_evidence', 'dense_features',
-    'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams', 'EXTRACTOR_KEYS',
-    'extractor_settings', 'FeatureCache',
+    'calibrate_min_inliers', 'claim_order', 'claimed_frames', 'ClaimOrder', 'dense_evidence',
+    'dense_features', 'dense_features_batch', 'DenseEvidence', 'DenseFeatures', 'DenseParams',
+    'EXTRACTOR_KEYS', 'extractor_settings', 'FeatureCache',
     'FeatureExtractor', 'GeometryParams', 'Intrinsics', 'intrinsics_from_config', 'KINDS',
     'LocalFeatures', 'map_claim_frames', 'MapFrames', 'MapPairs', 'Neighbours',
     'NOT_AVAILABLE', 'NOT_VERIFIABLE', 'OFF', 'PairMemo', 'PairResult', 'path_frames',
