@@ -7,8 +7,8 @@ revisit begins at the trajectory's first place, where sequence paths run before 
 entry: the node must close most revisit windows, from the first few on, and publish each as a
 ``LoopClosure``. Ground truth: query frame i shows ref frames i-2 .. i+2 (``ground_truth.csv``);
 a closure is judged by the two frames it joins (its verified pair, localised:
-``verify.localise_radius``). Views overlap over a few frames of a self-similar corridor, so a
-closure may land a frame beyond the tolerance (bench/results/online_loop.md), never farther.
+``verify.localise_radius``; to the inlier peak where the sequence tests did not accept the
+window, ``verify.localise_unaccepted``). Every closure must join frames within the tolerance.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def test_corridor_online_stream_closes_its_loop_from_the_start(tmp_path, monkeyp
     assert len(closed) >= 0.8 * len(revisit)
     assert min(closed) <= 15  # the return to the trajectory's start closes early
     assert len(off) == len(closed)
-    assert max(off.values()) <= 3 and sum(v <= 2 for v in off.values()) >= 0.95 * len(off)
+    assert max(off.values()) <= 2  # every closure joins frames of one place
     # every decided window went out as a LoopClosure, none other
     assert len(closures) == sum(d['loop_closure']['loop_closure'] for d in docs)
     assert all(c.decided_by == 'verification' and 0 <= c.confidence <= 1 for c in closures)

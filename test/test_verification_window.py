@@ -11,6 +11,8 @@ from vdna_pr_ros.evaluation.ground_truth import GroundTruth
 from vdna_pr_ros.evaluation.verified import verified_scores
 from vdna_pr_ros.io.images import read_image_file
 from vdna_pr_ros.maps.map_db import MapDatabase
+from vdna_pr_ros.pipeline.live_verify import LiveVerification
+from vdna_pr_ros.pipeline.window_result import Result
 from vdna_pr_ros.verification import (
     claim_order, claimed_frames, FeatureCache, FeatureExtractor, map_claim_frames, MapFrames,
     NOT_AVAILABLE, path_frames, query_claim_frames, QueryFrames, REJECTED, VERIFIED, Verifier)
@@ -279,3 +281,35 @@ def test_a_verified_pair_is_localised_to_the_centre_of_its_neighbours_inliers():
     (off,) = Verifier(VerifyConfig(localise_radius=0)).verify(
         query, [64], lambda e, n: claimed, budget_ms=0, neighbours_of=neighbours)
     assert off.map_entry == 64
+
+
+def test_an_unaccepted_claim_is_localised_to_its_neighbours_inlier_peak():
+    corridor = require_shared('data', 'corridor')
+    verifier = Verifier(VerifyConfig(localise_radius=1))
+    ex = verifier.extractor
+    ref = {j: ex.extract(read_image_file(corridor / 'ref' / f'{j:07d}.jpg')) for j in (10, 11, 12)}
+    query = QueryFrames(ex, [(1008, read_image_file(corridor / 'query' / '0000008.jpg'))])
+    # the Corridor stream's first closure: map frame 11 claimed for query frame 8; frame 10
+    # has the most inliers, frame 12 more than 11, so the centre stays at 11 (3 off)
+    claimed = [(11, ref[11])]
+
+    def neighbours(rank, entry, radius):
+        return [(j, ref[j]) for j in (entry + 1, entry - 1) if j in ref]
+
+    def localised(peak: bool):
+        (result,) = verifier.verify(query, [11], lambda e, n: claimed, budget_ms=0,
+                                    neighbours_of=neighbours, peak_of=lambda rank: peak)
+        return result
+    centre, peak = localised(False), localised(True)
+    assert centre.verified and peak.verified
+    assert centre.map_entry == 11 and peak.map_entry == 10
+
+
+def test_only_the_accepted_rank_1_is_localised_to_the_centre():
+    def result(accepted: bool) -> Result:
+        return Result(0, [0], [{'entry': 3}, {'entry': 4}], 10, accepted=accepted)
+    peaked = LiveVerification(VerifyConfig(), None).peaked
+    assert [peaked(result(True))(r) for r in (0, 1)] == [False, True]
+    assert [peaked(result(False))(r) for r in (0, 1)] == [True, True]
+    centre = LiveVerification(VerifyConfig(localise_unaccepted='centre'), None).peaked
+    assert [centre(result(False))(r) for r in (0, 1)] == [False, False]

@@ -389,6 +389,14 @@ class VerifyConfig:
     #: frame and claimed offset: 1 kept 64 of 66 right claims at +-2 frames and moved 20 of
     #: 53 at +-3 into the tolerance; 2 moved 30 but let 7 right ones out. 0: the claim.
     localise_radius: int = setting(1, between=(0, 100), dynamic=True)
+    #: How a window the sequence tests did not accept localises its verified pair: 'peak'
+    #: (the pair with the most inliers) or 'centre' (as accepted windows do). The centre
+    #: leans on the claim, which suits a sure claim: over every verified Corridor claim
+    #: within +-3 frames it kept 180 of 182 right ones and mended 19 of 53 off ones, the
+    #: peak 176 and 29, so the peak joins fewer wrong frames while under 89.6 % of the
+    #: claims are right (bench/study_localise.py; Corridor stream: the accepted windows'
+    #: rank 1 was right for 95 of 101, the unaccepted ones' for 1 of 6).
+    localise_unaccepted: str = setting('peak', choices=('peak', 'centre'), dynamic=True)
     #: Claimed frame pairs tried per candidate, newest first (see centre_first); verified
     #: when one pair is. The window claims that the query frame k before its newest shows the
     #: map frame k before the entry's, the sequence that each earlier query window showed the

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from typing import Callable
 
 from vdna_pr_ros.config import VerifyConfig
 from vdna_pr_ros.maps.map_db import MapDatabase
@@ -109,6 +110,16 @@ class LiveVerification:
                 return self.neighbours(entry, radius, result.searched)
         return of
 
+    def peaked(self, result: Result) -> Callable[[int], bool]:
+        """
+        Whether a candidate's verified pair is localised to its neighbours' inlier peak.
+
+        Only ``result``'s rank 1 carries the sequence acceptance; a claim it does not back
+        goes to the peak (``verify.localise_unaccepted`` 'peak'), a backed one to the centre.
+        """
+        peak = self.cfg.localise_unaccepted == 'peak'
+        return lambda rank: peak and not (rank == 0 and result.accepted)
+
     def orders(self, result: Result, seq_len: int) -> ClaimOrder | None:
         """Return the order each candidate's claimed pairs are tried in (verify.centre_first)."""
         if not self.cfg.centre_first:
@@ -124,15 +135,17 @@ class LiveVerification:
         """
         Verify ``result``'s candidates in place (adds ``verification``; may re-rank).
 
-        ``neighbours_of``: where a verified pair may be localised (None: not localised);
-        ``order_of``: the order of each candidate's pairs (:meth:`orders`; None: newest first).
+        ``neighbours_of``: where a verified pair may be localised (None: not localised; how:
+        :meth:`peaked`); ``order_of``: the order of each candidate's pairs (:meth:`orders`;
+        None: newest first).
         """
         # re-ranking puts the nearest verified candidate first: nearer ones are still tried
         distances = [c['distance'] for c in result.candidates] if self.cfg.rerank else None
         outcomes = self.verifier.verify(query, range(len(result.candidates)),
                                         lambda i, n: pairs[i][:n] if i < len(pairs) else [],
                                         intrinsics, self._map_intrinsics(), budget_ms,
-                                        distances, neighbours_of, order_of)
+                                        distances, neighbours_of, order_of,
+                                        self.peaked(result))
         for cand, outcome in zip(result.candidates, outcomes):
             cand['verification'] = outcome.to_dict()
         if self.cfg.rerank and any(o.verified for o in outcomes):

@@ -116,7 +116,8 @@ class Verifier:
                budget_ms: float | None = None,
                order_key: Sequence[float] | None = None,
                neighbours_of: Neighbours | None = None,
-               order_of: ClaimOrder | None = None) -> list[PairResult]:
+               order_of: ClaimOrder | None = None,
+               peak_of: Callable[[int], bool] | None = None) -> list[PairResult]:
         """
         Verify ``entries`` (best first) against the ``query`` window; one PairResult each.
 
@@ -132,7 +133,8 @@ class Verifier:
         whose key is below every verified one's (they would still be ranked first). ``k_map``
         defaults to ``k_query``: the same camera, possibly at another resolution. Given
         ``neighbours_of``, a pair verified by local features is localised
-        (``verify.localise_radius``, :meth:`_localise`). Given ``order_of``, frames with
+        (``verify.localise_radius``, :meth:`_localise`), to its neighbours' inlier peak
+        where ``peak_of(rank)`` says so (else their centre). Given ``order_of``, frames with
         local features try a candidate's pairs in its order (:func:`.window.claim_order`:
         an off-speed path's surest claims first); the dense stage keeps newest first.
         """
@@ -158,7 +160,8 @@ class Verifier:
             if result.verified and result.verifier != 'dense' and neighbours_of is not None \
                     and self.cfg.localise_radius > 0 and result.map_entry is not None:
                 result = self._localise(query, result, neighbours_of(
-                    rank, result.map_entry, self.cfg.localise_radius), k_query, k_map)
+                    rank, result.map_entry, self.cfg.localise_radius), k_query, k_map,
+                    peak_of is not None and peak_of(rank))
             result.time_ms = (time.perf_counter() - t0) * 1e3
             out.append(result)
         return out
@@ -212,7 +215,8 @@ class Verifier:
         return best
 
     def _localise(self, query: QueryFrames, claimed: PairResult, neighbours: MapPairs,
-                  k_query: Intrinsics | None, k_map: Intrinsics | None) -> PairResult:
+                  k_query: Intrinsics | None, k_map: Intrinsics | None,
+                  peak: bool = False) -> PairResult:
         """
         Return the pair nearest the inlier-weighted centre of ``claimed`` and its neighbours.
 
@@ -220,7 +224,9 @@ class Verifier:
         Inliers grow with view overlap, which falls off on both sides of the nearest view, so
         the centre of the inlier profile marks it; its peak alone is flat and moves with
         texture (Corridor, radius 1: the peak let 6 of 66 right claims out of +-2 frames,
-        the centre 2).
+        the centre 2). The centre leans on the claim, though: with ``peak`` (a claim the
+        sequence tests did not accept, ``verify.localise_unaccepted``) the pair with the
+        most inliers wins, ties to the one nearest the claim.
         """
         found = [claimed]
         for held, cand in neighbours:
@@ -232,6 +238,8 @@ class Verifier:
             return claimed
         steps = np.array([r.map_entry - claimed.map_entry for r in found], float)
         weights = np.array([r.inliers for r in found], float)
+        if peak:
+            return found[int(np.argmax(weights - 1e-6 * np.abs(steps)))]
         centre = float((steps * weights).sum() / weights.sum())
         return found[int(np.argmin(np.abs(steps - centre) + 1e-6 * np.abs(steps)))]
 
