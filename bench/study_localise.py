@@ -20,7 +20,7 @@ import argparse
 from pathlib import Path
 import sys
 
-import _common  # noqa: F401 (this checkout on sys.path)
+import _common  # this checkout on sys.path; publish
 import numpy as np
 from tqdm import tqdm
 
@@ -112,10 +112,7 @@ def main(argv: list[str] | None = None) -> int:
                f'{100 * break_even(found["centre", r], found["peak", r]):.1f} % of the claims '
                'are right' for r in (1, 2)), '',
              f'Command: `python bench/study_localise.py {" ".join(argv or sys.argv[1:])}`']
-    print('\n'.join(lines))
-    if args.out:
-        Path(args.out).write_text('\n'.join(lines) + '\n')
-    return 0
+    return _common.publish('\n'.join(lines), args.out)
 
 
 if __name__ == '__main__':
