@@ -28,6 +28,7 @@ from vdna_pr_ros.config import VerifyConfig  # noqa: E402
 from vdna_pr_ros.io.images import read_image_file  # noqa: E402
 from vdna_pr_ros.verification.features import FeatureExtractor  # noqa: E402
 from vdna_pr_ros.verification.geometry import GeometryParams, verify_pair  # noqa: E402
+from vdna_pr_ros.verification.verifier import localised_position  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / 'shared'
 
@@ -54,12 +55,7 @@ def localise(inliers: np.ndarray, claim: int, radius: int, peak: bool) -> int:
     """Return the map frame a verified claim is localised to (``Verifier._localise``'s rule)."""
     found = [k for k in range(claim - radius, claim + radius + 1)
              if 0 <= k < len(inliers) and inliers[k] > 0]
-    steps = np.array(found, float) - claim
-    weights = inliers[found].astype(float)
-    if peak:
-        return found[int(np.argmax(weights - 1e-6 * np.abs(steps)))]
-    centre = float((steps * weights).sum() / weights.sum())
-    return found[int(np.argmin(np.abs(steps - centre) + 1e-6 * np.abs(steps)))]
+    return found[localised_position([k - claim for k in found], inliers[found], peak)]
 
 
 def tally(band: np.ndarray, claims: int, tol: int, radius: int, peak: bool) -> dict:

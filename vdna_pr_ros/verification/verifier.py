@@ -236,12 +236,8 @@ class Verifier:
                 found.append(result)
         if len(found) == 1:
             return claimed
-        steps = np.array([r.map_entry - claimed.map_entry for r in found], float)
-        weights = np.array([r.inliers for r in found], float)
-        if peak:
-            return found[int(np.argmax(weights - 1e-6 * np.abs(steps)))]
-        centre = float((steps * weights).sum() / weights.sum())
-        return found[int(np.argmin(np.abs(steps - centre) + 1e-6 * np.abs(steps)))]
+        steps = [r.map_entry - claimed.map_entry for r in found]
+        return found[localised_position(steps, [r.inliers for r in found], peak)]
 
     def _pair_of(self, query: QueryFrames, k: int, held: int | None,
                  cand: LocalFeatures | None, k_query: Intrinsics | None,
@@ -305,6 +301,21 @@ class Verifier:
             while len(self._dense_cache) > DENSE_CACHE:
                 self._dense_cache.popitem(last=False)
         return made
+
+
+def localised_position(steps: Sequence[float], inliers: Sequence[float], peak: bool) -> int:
+    """
+    Position of the pair a verified claim is localised to (:meth:`Verifier._localise`).
+
+    ``steps``: each verified pair's map entry minus the claimed one; ``inliers``: theirs.
+    ``peak``: the most inliers, else the pair nearest the inlier-weighted centre; ties go to
+    the pair nearest the claim.
+    """
+    steps, weights = np.asarray(steps, float), np.asarray(inliers, float)
+    if peak:
+        return int(np.argmax(weights - 1e-6 * np.abs(steps)))
+    centre = float((steps * weights).sum() / weights.sum())
+    return int(np.argmin(np.abs(steps - centre) + 1e-6 * np.abs(steps)))
 
 
 def _rank(result: PairResult) -> tuple[int, int, int]:
